@@ -1,0 +1,775 @@
+"""FlowCritic: PPO whose critic is a flow-matching model of the return distribution.
+
+Zhong et al., "FlowCritic: Bridging Value Estimation with Flow Matching in Reinforcement Learning".
+One file, read top to bottom against the paper's Algorithm 1: the equations are small functions
+(velocity field, Euler sampling, distributional TD target, clipped flow-matching loss, truncated
+estimator, CoV weights, weighted PPO loss), then the baseline critics, then one training loop.
+
+    python flowcritic.py --env Ant                     # FlowCritic at the paper's Table I defaults
+    python flowcritic.py --env Ant --critic mse        # PPO baseline (also avc, cve, qd)
+    python flowcritic.py --bench                       # iteration time and sampling GFLOP/s
+
+Not included: the paper's Isaac Gym tasks (the MuJoCo tasks live in envs.py) and multi-GPU training.
+"""
+import copy
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import envs
+
+
+@dataclass
+class Args:
+    env: str = "Ant"
+    """task name from envs.py (e.g. Ant, Humanoid, Go2) or any Gymnasium id"""
+    critic: str = "flow"
+    """value model: flow (FlowCritic), mse (PPO), avc (mean of 5), cve (min of 5), qd (51 quantiles)"""
+    exp_name: str = "flowcritic"
+    """name of this experiment, part of the run name"""
+    seed: int = 1
+    """seed of the experiment (torch, numpy and the environments)"""
+    total_timesteps: int = 30_000_000
+    """total environment steps of the run"""
+    num_envs: int = 1024
+    """N_e: number of parallel environments (Table I)"""
+    num_steps: int = 16
+    """T: rollout length per environment and iteration (Table I)"""
+    update_epochs: int = 4
+    """K: epochs over the iteration's data (Table I)"""
+    num_minibatches: int = 2
+    """minibatches per epoch (Table I: 2 minibatches of 8192)"""
+    learning_rate: float = 5e-4
+    """Adam learning rate of both the actor and the critic optimiser (Table I)"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.95
+    """GAE lambda, also the lambda of the distributional return target (Eq. 15)"""
+    clip_coef: float = 0.2
+    """PPO ratio clip epsilon"""
+    norm_adv: bool = True
+    """normalise advantages per minibatch"""
+    ent_coef: float = 0.0
+    """entropy bonus coefficient (not in Table I; CleanRL's continuous default)"""
+    max_grad_norm: float = 1.0
+    """gradient-norm clip, applied to actor and critic separately"""
+    actor_hidden: tuple[int, ...] = (256, 256)
+    """actor MLP widths (Tanh)"""
+    critic_hidden: tuple[int, ...] = (512, 512, 512, 512)
+    """critic MLP widths (ReLU); for flow this is the velocity field f(o, t, s)"""
+    n_samples: int = 10
+    """n: return samples per state for the value estimate and CoV (Eq. 21, 25)"""
+    trunc_m: int = 1
+    """m: largest samples dropped by the truncated estimator (Eq. 22); 0 disables truncation"""
+    vclip: bool = True
+    """clip the velocity update against the iteration's old field (Eq. 20); off = plain CFM loss"""
+    vclip_delta: float = 0.2
+    """delta: velocity clipping threshold (Eq. 19)"""
+    cov_alpha: float = 0.1
+    """alpha: CoV temperature of w = exp(-alpha * CoV) (Eq. 26); 0 disables the weighting"""
+    ode_steps: int = 5
+    """Euler steps of the sampling ODE (Eq. 12)"""
+    n_critics: int = 5
+    """ensemble size for avc / cve"""
+    n_quantiles: int = 51
+    """quantiles for qd"""
+    huber_kappa: float = 1.0
+    """quantile Huber loss kappa for qd"""
+    norm_obs: bool = True
+    """running mean/std observation normalisation (saved with the model, baked into the export)"""
+    scale_rewards: bool = True
+    """divide rewards by a running std of the discounted return (no mean shift, see RewardScaler)"""
+    bf16: bool = True
+    """bf16 for the return-sampling pass (V_hat and CoV stay within tolerance of fp32, see README)"""
+    cuda: bool = False
+    """use CUDA when available"""
+    threads: int = 0
+    """torch CPU threads (0: all cores)"""
+    checkpoint_every: int = 50
+    """write a checkpoint every this many iterations (and at the end)"""
+    resume: Optional[str] = None
+    """checkpoint to continue from (its arguments are used; --total-timesteps may extend the run)"""
+    run_dir: Optional[str] = None
+    """output folder (default: runs/{env}__{exp_name}__{critic}__{seed}__{time})"""
+    track: bool = False
+    """log to Weights & Biases (needs `pip install wandb`)"""
+    wandb_project: str = "flowcritic"
+    """wandb project name"""
+    bench: bool = False
+    """run the benchmark (iteration time flow vs mse, sampling GFLOP/s vs matmul peak) and exit"""
+    env_kwargs: str = "{}"
+    """JSON dict of extra keyword arguments for envs.make (e.g. '{"randomize": false}')"""
+
+
+CRITICS = ("flow", "mse", "avc", "cve", "qd")
+
+
+# ----------------------------------------------------------------------------- networks
+
+def mlp(sizes, activation, out_std=1.0):
+    layers = []
+    for i in range(len(sizes) - 1):
+        lin = nn.Linear(sizes[i], sizes[i + 1])
+        last = i == len(sizes) - 2
+        nn.init.orthogonal_(lin.weight, out_std if last else math.sqrt(2))
+        nn.init.zeros_(lin.bias)
+        layers += [lin] if last else [lin, activation()]
+    return nn.Sequential(*layers)
+
+
+class Normalizer(nn.Module):
+    """Running mean/std of observations; a module so it is saved with the model and exported."""
+
+    def __init__(self, dim, clip=10.0):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.tensor(1e-4))
+        self.clip = clip
+
+    @torch.no_grad()
+    def update(self, x):
+        x = x.reshape(-1, x.shape[-1]).double()
+        b_mean, b_var, b_count = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        delta, tot = b_mean - self.mean, self.count + b_count
+        m2 = self.var * self.count + b_var * b_count + delta**2 * self.count * b_count / tot
+        self.mean += (delta * b_count / tot).float()
+        self.var.copy_((m2 / tot).float())
+        self.count.copy_(tot)
+
+    def forward(self, x):
+        return torch.clamp((x - self.mean) / torch.sqrt(self.var + 1e-8), -self.clip, self.clip)
+
+
+class Actor(nn.Module):
+    """Gaussian policy: Tanh MLP mean, state-independent log-std."""
+
+    def __init__(self, obs_dim, act_dim, hidden):
+        super().__init__()
+        self.mean = mlp([obs_dim, *hidden, act_dim], nn.Tanh, out_std=0.01)
+        self.logstd = nn.Parameter(torch.zeros(act_dim))
+
+    def dist(self, obs):
+        mean = self.mean(obs)
+        return torch.distributions.Normal(mean, self.logstd.exp().expand_as(mean))
+
+
+class VelocityField(nn.Module):
+    """f_theta(o, t, s): velocity of the return sample o at flow time t, conditioned on the state s.
+
+    The input is the concatenation [s, o, t] with raw scalar t (the paper does not specify a time
+    embedding; the 5-step Euler sampler only queries t in {0, .2, .4, .6, .8}). The first layer is
+    linear, so its state part W_s s + b is computed once per state (`embed`) and shared by all n
+    samples and all ODE steps (`velocity`); `forward` is the plain concatenated MLP.
+    """
+
+    def __init__(self, obs_dim, hidden):
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.net = mlp([obs_dim + 2, *hidden, 1], nn.ReLU)
+
+    def embed(self, obs):
+        first = self.net[0]
+        return F.linear(obs, first.weight[:, : self.obs_dim], first.bias)
+
+    def velocity(self, h, o, t):
+        w = self.net[0].weight
+        x = h + o * w[:, self.obs_dim] + t * w[:, self.obs_dim + 1]
+        return self.net[1:](x).squeeze(-1)
+
+    def forward(self, obs, o, t):
+        return self.net(torch.cat([obs, o[:, None], t[:, None]], -1)).squeeze(-1)
+
+
+# ----------------------------------------------------------------------------- the paper's equations
+
+def sample_returns(field, obs, eps, ode_steps=5, chunk=256):
+    """z = F_theta(s, eps): integrate do/dt = f(o, t, s) from o^0 = eps to t = 1 (Eq. 11-13).
+
+    Euler with fixed step 1/ode_steps (Eq. 13). obs [B, d], eps [B, n] -> z [B, n]; all n samples of
+    all states go through the network together, `chunk` states at a time so that the activations
+    stay in cache. The network runs in the field's dtype (a bf16 copy on --bf16); the ODE state o is
+    accumulated in fp32.
+    """
+    dtype = field.net[0].weight.dtype
+    out = []
+    dt = 1.0 / ode_steps
+    for i in range(0, obs.shape[0], chunk):
+        h = field.embed(obs[i : i + chunk].to(dtype))
+        B, n = eps[i : i + chunk].shape
+        h = h[:, None, :].expand(B, n, h.shape[-1]).reshape(B * n, -1)
+        o = eps[i : i + chunk].reshape(B * n, 1).float()
+        for k in range(ode_steps):
+            o = o + dt * field.velocity(h, o.to(dtype), k * dt)[:, None].float()
+        out.append(o.view(B, n))
+    return torch.cat(out)
+
+
+def truncated_mean(z, m):
+    """V_trunc(s) = mean of the n - m smallest of the n return samples (Eq. 22); m = 0 is Eq. 21."""
+    n = z.shape[-1]
+    return z.sort(dim=-1).values[..., : n - m].mean(-1)
+
+
+def coefficient_of_variation(z):
+    """kappa = sigma / (|mu| + 1e-8) over the n samples, population std (Eq. 25).
+
+    CoV is not shift-invariant, so returns are never centred: rewards are only divided by a scale.
+    """
+    return z.std(dim=-1, unbiased=False) / (z.mean(-1).abs() + 1e-8)
+
+
+def cov_weights(kappa, alpha):
+    """w = exp(-alpha kappa), normalised over the whole batch to sum to N_e * T (Eq. 26)."""
+    w = torch.exp(-alpha * kappa)
+    return w * (w.numel() / w.sum())
+
+
+def gae(rewards, values, next_values, terminated, dones, gamma, lam):
+    """Generalised advantage sum_l (gamma lam)^l delta_{t+l} over the rollout (Eq. 24).
+
+    rewards, terminated, dones: [T, N]; values, next_values: [T, N] or [T, N, k] (k sample columns).
+    next_values[t] is V(s_{t+1}), or V(true final obs) where the episode was truncated at t: a time
+    limit bootstraps, a termination does not (1 - terminated), and no sum crosses an episode end
+    (1 - dones). With one return sample per state in place of V, delta_t is the distributional TD
+    sample zeta_t (Eq. 14) and advantage + values is the distributional return target z_hat (Eq. 15).
+    """
+    extra = (None,) * (values.dim() - 2)
+    not_term = (1.0 - terminated.float())[(..., *extra)]
+    not_done = (1.0 - dones.float())[(..., *extra)]
+    delta = rewards[(..., *extra)] + gamma * not_term * next_values - values
+    adv = torch.zeros_like(values)
+    last = torch.zeros_like(values[0])
+    for t in reversed(range(values.shape[0])):
+        last = delta[t] + gamma * lam * not_done[t] * last
+        adv[t] = last
+    return adv
+
+
+def split_bootstrap(x, T, N, trunc_idx):
+    """Per-state outputs of the one batched pass -> x(s_t) [T, N, ...] and x(s_{t+1}) [T, N, ...].
+
+    x holds s_0..s_{T-1} (row t*N + env), then s_T, then the true final states of the episodes
+    truncated at the flat indices trunc_idx; those replace the buffer's s_{t+1}, which there is
+    already the first state of the next episode (time-limit bootstrapping).
+    """
+    cur = x[: (T + 1) * N].view(T + 1, N, *x.shape[1:])
+    nxt = cur[1:].clone()
+    nxt.view(T * N, *x.shape[1:])[trunc_idx] = x[(T + 1) * N :]
+    return cur[:-1], nxt
+
+
+def flow_path(eps, z_hat, t):
+    """Linear path o^t = (1 - t) eps + t z_hat and its target velocity u = z_hat - eps (Eq. 16-17)."""
+    return (1 - t) * eps + t * z_hat, z_hat - eps
+
+
+def flow_matching_loss(v_new, v_old, u, delta):
+    """Clipped CFM loss max(|v_new - u|^2, |v_old + clip(v_new - v_old, -delta, delta) - u|^2) (Eq. 20).
+
+    v_old comes from the velocity field as it was at the start of the iteration (Eq. 18); delta=None
+    gives the unclipped loss of Eq. 18's left-hand side (the ablation without velocity clipping).
+    """
+    loss = (v_new - u) ** 2
+    if delta is not None:
+        v_clipped = v_old + torch.clamp(v_new - v_old, -delta, delta)
+        loss = torch.max(loss, (v_clipped - u) ** 2)
+    return loss.mean()
+
+
+def weighted_ppo_loss(logratio, advantages, weights, clip_coef):
+    """-E[w min(rho A, clip(rho, 1-eps, 1+eps) A)], the CoV-weighted PPO objective (Eq. 27)."""
+    ratio = logratio.exp()
+    surrogate = torch.min(ratio * advantages, torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef) * advantages)
+    return -(weights * surrogate).mean()
+
+
+def quantile_huber_loss(quantiles, targets, kappa):
+    """QR-DQN quantile Huber loss between predicted quantiles [B, Q] and target samples [B, K]."""
+    Q = quantiles.shape[-1]
+    tau = (torch.arange(Q, device=quantiles.device, dtype=quantiles.dtype) + 0.5) / Q
+    u = targets[:, None, :] - quantiles[:, :, None]  # [B, Q, K]
+    huber = torch.where(u.abs() <= kappa, 0.5 * u**2, kappa * (u.abs() - 0.5 * kappa))
+    return ((tau[None, :, None] - (u.detach() < 0).float()).abs() * huber / kappa).sum(1).mean()
+
+
+# ----------------------------------------------------------------------------- critics
+# Each critic has the same interface:
+#   evaluate(obs) -> value [B], bootstrap columns [B, k] (what the lambda-return is built on), CoV or None
+#   loss(obs, target [B, k]) -> scalar;  begin_update() snapshots what the loss compares against.
+
+
+class FlowCritic(nn.Module):
+    def __init__(self, obs_dim, args):
+        super().__init__()
+        self.field = VelocityField(obs_dim, args.critic_hidden)
+        self.args = args
+        self.old = None
+
+    @torch.inference_mode()
+    def evaluate(self, obs):
+        a = self.args
+        eps = torch.randn(obs.shape[0], a.n_samples, device=obs.device)
+        field = copy.deepcopy(self.field).to(torch.bfloat16) if a.bf16 else self.field
+        z = sample_returns(field, obs, eps, a.ode_steps)
+        # The single sample F(s_t, eps_t) of the target (Eq. 14-15) is sample 0 of the n, so zeta_t
+        # and zeta_{t+1} share the prior sample of s_{t+1} and the target telescopes as in GAE.
+        return truncated_mean(z, a.trunc_m), z[:, :1], coefficient_of_variation(z)
+
+    def begin_update(self):
+        self.old = copy.deepcopy(self.field).requires_grad_(False)
+
+    def loss(self, obs, target):
+        # Standard CFM pairing: a fresh prior sample and flow time per state and minibatch (Eq. 10).
+        z_hat = target[:, 0]
+        eps, t = torch.randn_like(z_hat), torch.rand_like(z_hat)
+        o, u = flow_path(eps, z_hat, t)
+        v_new = self.field(obs, o, t)
+        with torch.no_grad():
+            v_old = self.old(obs, o, t)
+        return flow_matching_loss(v_new, v_old, u, self.args.vclip_delta if self.args.vclip else None)
+
+
+class EnsembleCritic(nn.Module):
+    """mse: one regression critic (PPO). avc: mean of k critics. cve: minimum of k critics (SAC-N)."""
+
+    def __init__(self, obs_dim, args, k=1, reduce="mean"):
+        super().__init__()
+        self.nets = nn.ModuleList(mlp([obs_dim, *args.critic_hidden, 1], nn.ReLU) for _ in range(k))
+        self.reduce = reduce
+
+    def values(self, obs):
+        return torch.cat([net(obs) for net in self.nets], -1)  # [B, k]
+
+    @torch.inference_mode()
+    def evaluate(self, obs):
+        v = self.values(obs)
+        v = v.mean(-1) if self.reduce == "mean" else v.min(-1).values
+        return v, v[:, None], None
+
+    def begin_update(self):
+        pass
+
+    def loss(self, obs, target):
+        return ((self.values(obs) - target) ** 2).mean()  # every member regresses on the same return
+
+
+class QuantileCritic(nn.Module):
+    """qd: 51 quantiles, quantile Huber loss, value = mean of the quantiles (QR-DQN / TQC in PPO).
+
+    The target of quantile j is the lambda-return built on quantile j itself (each column through
+    gae()), the quantile analogue of FlowCritic's distributional return target.
+    """
+
+    def __init__(self, obs_dim, args):
+        super().__init__()
+        self.net = mlp([obs_dim, *args.critic_hidden, args.n_quantiles], nn.ReLU)
+        self.kappa = args.huber_kappa
+
+    @torch.inference_mode()
+    def evaluate(self, obs):
+        q = self.net(obs)
+        return q.mean(-1), q, None
+
+    def begin_update(self):
+        pass
+
+    def loss(self, obs, target):
+        return quantile_huber_loss(self.net(obs), target, self.kappa)
+
+
+def make_critic(obs_dim, args):
+    if args.critic == "flow":
+        return FlowCritic(obs_dim, args)
+    if args.critic == "qd":
+        return QuantileCritic(obs_dim, args)
+    k = 1 if args.critic == "mse" else args.n_critics
+    return EnsembleCritic(obs_dim, args, k, "min" if args.critic == "cve" else "mean")
+
+
+class RewardScaler:
+    """Divide rewards by the running std of the discounted return (as Gymnasium's NormalizeReward).
+
+    The prior is N(0, 1) and delta = 0.2 is in velocity units, so the modelled returns must be O(1);
+    the scale is shared by all states and there is no mean shift, which keeps the CoV meaningful.
+    """
+
+    def __init__(self, num_envs, gamma, device):
+        self.ret = torch.zeros(num_envs, dtype=torch.float64, device=device)
+        self.stats = Normalizer(1).to(device)
+        self.gamma = gamma
+
+    def __call__(self, reward, dones):
+        self.ret = self.ret * self.gamma + reward
+        self.stats.update(self.ret[:, None].float())
+        self.ret[dones] = 0.0
+        return reward / torch.sqrt(self.stats.var[0] + 1e-8)
+
+
+# ----------------------------------------------------------------------------- export and checkpoints
+
+class ExportedPolicy(nn.Module):
+    """Deterministic deployment policy: observation normaliser + actor mean, in one TorchScript file."""
+
+    def __init__(self, obs_norm, actor_mean):
+        super().__init__()
+        self.obs_norm, self.actor_mean = obs_norm, actor_mean
+
+    def forward(self, obs):
+        return self.actor_mean(self.obs_norm(obs))
+
+
+def export_policy(path, actor, obs_norm, metadata):
+    module = ExportedPolicy(copy.deepcopy(obs_norm).cpu(), copy.deepcopy(actor.mean).cpu()).eval()
+    scripted = torch.jit.script(module)
+    tmp = f"{path}.tmp"
+    torch.jit.save(scripted, tmp, _extra_files={"metadata.json": json.dumps(metadata)})
+    os.replace(tmp, path)
+
+
+def load_policy(path):
+    """Load an exported policy: (TorchScript module, metadata dict)."""
+    extra = {"metadata.json": ""}
+    module = torch.jit.load(path, map_location="cpu", _extra_files=extra)
+    return module, json.loads(extra["metadata.json"])
+
+
+def save_checkpoint(path, state):
+    tmp = f"{path}.tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # atomic: a run killed mid-write leaves the previous checkpoint intact
+
+
+def load_checkpoint(path):
+    if not os.path.isfile(path):
+        raise ValueError(f"--resume: no such checkpoint file: {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ValueError(f"--resume: cannot read checkpoint {path}: {type(e).__name__}: {str(e).splitlines()[0]}")
+
+
+def check_args(args):
+    """Bad input fails before any work, with one clear line."""
+    if args.critic not in CRITICS:
+        raise ValueError(f"unknown critic {args.critic!r}; valid: {', '.join(CRITICS)}")
+    if args.num_envs < 1:
+        raise ValueError(f"--num-envs must be >= 1, got {args.num_envs}")
+    if args.num_steps < 1:
+        raise ValueError(f"--num-steps must be >= 1, got {args.num_steps}")
+    if (args.num_envs * args.num_steps) % args.num_minibatches:
+        raise ValueError(f"batch {args.num_envs}x{args.num_steps} is not divisible by {args.num_minibatches} minibatches")
+    if args.n_samples < 2:
+        raise ValueError(f"--n-samples must be >= 2 (CoV needs a spread), got {args.n_samples}")
+    if not 0 <= args.trunc_m < args.n_samples:
+        raise ValueError(f"--trunc-m must be in [0, n_samples), got {args.trunc_m} with n_samples {args.n_samples}")
+    if args.ode_steps < 1:
+        raise ValueError(f"--ode-steps must be >= 1, got {args.ode_steps}")
+    if args.env not in envs.TASKS and args.env not in gym.registry:
+        raise ValueError(f"unknown env {args.env!r}; valid: {', '.join(envs.TASKS)} or a Gymnasium id such as Pusher-v5")
+    try:
+        kw = json.loads(args.env_kwargs)
+        assert isinstance(kw, dict)
+    except Exception:
+        raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
+
+
+# ----------------------------------------------------------------------------- training (Algorithm 1)
+
+def train(args, max_iterations=None, quiet=False, iter_times=None):
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    ckpt = None
+    if args.resume:
+        ckpt = load_checkpoint(args.resume)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+
+    env = envs.make(args.env, args.num_envs, seed=args.seed, device=str(device), **json.loads(args.env_kwargs))
+    obs_dim, cobs_dim, act_dim = env.obs_dim, env.critic_obs_dim, env.act_dim
+    act_low, act_high = env.action_low.to(device), env.action_high.to(device)
+
+    actor = Actor(obs_dim, act_dim, args.actor_hidden).to(device)
+    critic = make_critic(cobs_dim, args).to(device)
+    obs_norm, cobs_norm = Normalizer(obs_dim).to(device), Normalizer(cobs_dim).to(device)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5)
+    scaler = RewardScaler(args.num_envs, args.gamma, device)
+    global_step, iteration, history = 0, 0, []
+    if ckpt is not None:
+        actor.load_state_dict(ckpt["actor"])
+        critic.load_state_dict(ckpt["critic"])
+        obs_norm.load_state_dict(ckpt["obs_norm"])
+        cobs_norm.load_state_dict(ckpt["cobs_norm"])
+        actor_opt.load_state_dict(ckpt["actor_opt"])
+        critic_opt.load_state_dict(ckpt["critic_opt"])
+        scaler.stats.load_state_dict(ckpt["reward_stats"])
+        global_step, iteration, history = ckpt["global_step"], ckpt["iteration"], [tuple(h) for h in ckpt["history"]]
+
+    run_name = f"{args.env}__{args.exp_name}__{args.critic}__{args.seed}__{int(time.time())}"
+    run_dir = args.run_dir or os.path.join("runs", run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(run_dir)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project, config=vars(args), name=run_name, sync_tensorboard=True)
+
+    N, T = args.num_envs, args.num_steps
+    batch_size = N * T
+    minibatch_size = batch_size // args.num_minibatches
+    num_iterations = args.total_timesteps // batch_size
+    if max_iterations is not None:
+        num_iterations = min(num_iterations, iteration + max_iterations)
+
+    obs_buf = torch.zeros(T, N, obs_dim, device=device)
+    cobs_buf = torch.zeros(T, N, cobs_dim, device=device)
+    act_buf = torch.zeros(T, N, act_dim, device=device)
+    logp_buf = torch.zeros(T, N, device=device)
+    rew_buf = torch.zeros(T, N, device=device)
+    term_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
+    done_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
+
+    def save(path_ckpt):
+        save_checkpoint(path_ckpt, {
+            "actor": actor.state_dict(), "critic": critic.state_dict(), "obs_norm": obs_norm.state_dict(),
+            "cobs_norm": cobs_norm.state_dict(), "actor_opt": actor_opt.state_dict(),
+            "critic_opt": critic_opt.state_dict(), "reward_stats": scaler.stats.state_dict(),
+            "args": asdict(args), "global_step": global_step, "iteration": iteration, "history": history,
+        })
+        meta = {"format": "flowcritic-policy/1", "env": args.env, "critic": args.critic, "obs_dim": obs_dim,
+                "act_dim": act_dim, "action_low": act_low.tolist(), "action_high": act_high.tolist(),
+                "global_step": global_step, **env.export_metadata()}
+        export_policy(os.path.join(run_dir, "policy.pt"), actor, obs_norm, meta)
+
+    next_obs, next_cobs = env.reset(), env.critic_obs()
+    start_time, start_step = time.time(), global_step
+    while iteration < num_iterations:
+        iteration += 1
+        t_collect = time.time()
+        ep_returns, unstable = [], 0
+        # -- 1. collect N_e x T transitions with the current policy (Algorithm 1, line 3)
+        final_cobs, trunc_idx = [], []
+        with torch.inference_mode():
+            for step in range(T):
+                obs_buf[step], cobs_buf[step] = next_obs, next_cobs
+                dist = actor.dist(obs_norm(next_obs) if args.norm_obs else next_obs)
+                action = dist.sample()
+                act_buf[step], logp_buf[step] = action, dist.log_prob(action).sum(-1)
+                next_obs, reward, terminated, truncated, info = env.step(torch.clamp(action, act_low, act_high))
+                next_cobs = env.critic_obs()
+                done = terminated | truncated
+                rew_buf[step] = scaler(reward, done) if args.scale_rewards else reward
+                term_buf[step], done_buf[step] = terminated, done
+                tr = torch.nonzero(truncated & ~terminated).squeeze(-1)
+                if tr.numel():
+                    trunc_idx.append(step * N + tr)
+                    final_cobs.append(info["final_critic_obs"][tr])
+                unstable += info.get("unstable", 0)
+                if len(info["episode_return"]):
+                    ep_returns += info["episode_return"].tolist()
+                global_step += N
+        t_learn = time.time()
+
+        # -- 2. value samples of every state of the iteration in one batched pass (lines 5-8):
+        # s_0..s_{T-1}, the bootstrap state s_T, and the true final states of truncated episodes.
+        nrm = (lambda x: cobs_norm(x)) if args.norm_obs else (lambda x: x)
+        trunc_idx = torch.cat(trunc_idx) if trunc_idx else torch.zeros(0, dtype=torch.long, device=device)
+        states = torch.cat([cobs_buf.reshape(-1, cobs_dim), next_cobs] + final_cobs)
+        value, boot, kappa = critic.evaluate(nrm(states))
+        values, next_values = split_bootstrap(value, T, N, trunc_idx)
+        boots, next_boots = split_bootstrap(boot, T, N, trunc_idx)
+
+        # -- 3. advantages on V_trunc (Eq. 23-24) and the distributional return target z_hat (Eq. 15)
+        advantages = gae(rew_buf, values, next_values, term_buf, done_buf, args.gamma, args.gae_lambda)
+        targets = gae(rew_buf, boots, next_boots, term_buf, done_buf, args.gamma, args.gae_lambda) + boots
+        returns = advantages + values
+        # -- 4. CoV weights over the whole batch (Eq. 25-26); baselines and alpha = 0 use w = 1
+        if kappa is not None and args.cov_alpha > 0:
+            weights = cov_weights(kappa[:batch_size], args.cov_alpha)
+        else:
+            weights = torch.ones(batch_size, device=device)
+
+        # -- 5. K epochs of minibatch updates of the critic and the weighted PPO objective (lines 9-14)
+        b_obs = obs_norm(obs_buf.reshape(-1, obs_dim)) if args.norm_obs else obs_buf.reshape(-1, obs_dim)
+        b_cobs = nrm(cobs_buf.reshape(-1, cobs_dim))
+        b_act, b_logp = act_buf.reshape(-1, act_dim), logp_buf.reshape(-1)
+        b_adv, b_tgt = advantages.reshape(-1), targets.reshape(batch_size, -1)
+        critic.begin_update()
+        clipfracs = []
+        for epoch in range(args.update_epochs):
+            perm = torch.randperm(batch_size, device=device)
+            for start in range(0, batch_size, minibatch_size):
+                mb = perm[start : start + minibatch_size]
+                v_loss = critic.loss(b_cobs[mb], b_tgt[mb])
+                critic_opt.zero_grad(set_to_none=True)
+                v_loss.backward()
+                nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
+                critic_opt.step()
+
+                dist = actor.dist(b_obs[mb])
+                newlogp = dist.log_prob(b_act[mb]).sum(-1)
+                logratio = newlogp - b_logp[mb]
+                mb_adv = b_adv[mb]
+                if args.norm_adv:
+                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
+                entropy = dist.entropy().sum(-1).mean()
+                actor_opt.zero_grad(set_to_none=True)
+                (pg_loss - args.ent_coef * entropy).backward()
+                nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+                actor_opt.step()
+                with torch.no_grad():
+                    approx_kl = ((logratio.exp() - 1) - logratio).mean()
+                    clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean().item())
+
+        # The normalisers move only between iterations: rollout, values and update see the same stats.
+        if args.norm_obs:
+            obs_norm.update(obs_buf)
+            cobs_norm.update(cobs_buf)
+
+        # -- 6. logging, checkpoints
+        now = time.time()
+        if iter_times is not None:
+            iter_times.append(now - t_collect)
+        sps = int((global_step - start_step) / (now - start_time))
+        var_y = returns.var()
+        explained_var = (1 - (returns - values).var() / var_y).item() if var_y > 0 else float("nan")
+        mean_ret = float(np.mean(ep_returns)) if ep_returns else float("nan")
+        if ep_returns:
+            history.append((global_step, mean_ret, len(ep_returns)))
+        scalars = {
+            "charts/episodic_return": mean_ret, "charts/SPS": sps, "charts/learning_rate": args.learning_rate,
+            "charts/value_mean": values.mean().item(), "charts/weight_min": weights.min().item(),
+            "charts/weight_max": weights.max().item(),
+            "charts/cov_mean": kappa[:batch_size].mean().item() if kappa is not None else float("nan"),
+            "charts/collect_time": t_learn - t_collect, "charts/learn_time": now - t_learn,
+            "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
+            "losses/entropy": entropy.item(), "losses/approx_kl": approx_kl.item(),
+            "losses/clipfrac": float(np.mean(clipfracs)), "losses/explained_variance": explained_var,
+            "charts/unstable_resets": unstable,
+        }
+        if args.critic == "flow":
+            scalars["losses/flow_loss"] = v_loss.item()
+        for k, v in scalars.items():
+            if not (isinstance(v, float) and math.isnan(v)):
+                writer.add_scalar(k, v, global_step)
+        if not quiet:
+            eta = (num_iterations - iteration) * batch_size / max(sps, 1)
+            print(f"iter {iteration}/{num_iterations} step {global_step} return {mean_ret:.1f} SPS {sps} "
+                  f"(collect {t_learn - t_collect:.2f}s learn {now - t_learn:.2f}s) "
+                  f"v_loss {v_loss.item():.4f} cov {scalars['charts/cov_mean']:.3f} ETA {eta / 60:.1f} min", flush=True)
+        if iteration % args.checkpoint_every == 0 or iteration == num_iterations:
+            save(os.path.join(run_dir, "checkpoint.pt"))
+
+    # The paper's metric: mean episodic return over the last 10% of training.
+    last = [(r, n) for s, r, n in history if s >= 0.9 * global_step]
+    final_ret = float(np.average([r for r, _ in last], weights=[n for _, n in last])) if last else float("nan")
+    summary = {"env": args.env, "critic": args.critic, "seed": args.seed, "global_step": global_step,
+               "episodic_return": final_ret, "sps": int((global_step - start_step) / (time.time() - start_time)),
+               "wall_s": round(time.time() - start_time, 1), "run_dir": run_dir}
+    summary = {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in summary.items()}
+    with open(os.path.join(run_dir, "summary.json"), "w") as f:
+        json.dump(summary, f)
+    writer.close()
+    env.close()
+    return summary
+
+
+# ----------------------------------------------------------------------------- benchmark
+
+def benchmark(args):
+    """Iteration time of flow vs mse at the given config, and GFLOP/s of the return sampling."""
+    torch.set_num_threads(args.threads or os.cpu_count())
+    dims = [args.critic_hidden[0]] * len(args.critic_hidden)
+    x = torch.randn(8192, dims[0])
+    w = torch.randn(dims[0], dims[0])
+    peaks = {}
+    for dt in (torch.float32, torch.bfloat16):
+        a, b = x.to(dt), w.to(dt)
+        for _ in range(3):
+            a @ b
+        t0 = time.perf_counter()
+        for _ in range(20):
+            a @ b
+        peaks[dt] = 2 * a.shape[0] * b.shape[0] * b.shape[1] * 20 / (time.perf_counter() - t0) / 1e9
+    print(f"matmul peak ({x.shape[0]}x{dims[0]} @ {dims[0]}x{dims[0]}): fp32 {peaks[torch.float32]:.0f} GFLOP/s, "
+          f"bf16 {peaks[torch.bfloat16]:.0f} GFLOP/s")
+
+    env = envs.make(args.env, 1, seed=0)
+    obs_dim = env.critic_obs_dim
+    env.close()
+    n_states = (args.num_steps + 1) * args.num_envs
+    field = VelocityField(obs_dim, args.critic_hidden)
+    sizes = [obs_dim + 2, *args.critic_hidden, 1]
+    flops_per_eval = 2 * sum(sizes[i + 1] * sizes[i] for i in range(1, len(sizes) - 1)) + 2 * 2 * sizes[1]
+    flops = n_states * args.n_samples * args.ode_steps * flops_per_eval + 2 * n_states * obs_dim * sizes[1]
+    obs = torch.randn(n_states, obs_dim)
+    eps = torch.randn(n_states, args.n_samples)
+    res = {}
+    for name, bf16 in (("fp32", False), ("bf16", True)):
+        f = copy.deepcopy(field).to(torch.bfloat16) if bf16 else field
+        with torch.inference_mode():
+            sample_returns(f, obs[:4096], eps[:4096], args.ode_steps)
+            t0 = time.perf_counter()
+            z = sample_returns(f, obs, eps, args.ode_steps)
+            el = time.perf_counter() - t0
+        res[name] = z
+        peak = peaks[torch.bfloat16 if bf16 else torch.float32]
+        print(f"return sampling {name}: {n_states} states x {args.n_samples} samples x {args.ode_steps} steps "
+              f"in {el:.2f}s = {flops / el / 1e9:.0f} GFLOP/s ({flops / el / 1e9 / peak:.0%} of {name} matmul peak)")
+    v32, v16 = truncated_mean(res["fp32"], args.trunc_m), truncated_mean(res["bf16"], args.trunc_m)
+    c32, c16 = coefficient_of_variation(res["fp32"]), coefficient_of_variation(res["bf16"])
+    print(f"bf16 vs fp32 (untrained field): max |dV_trunc| {(v32 - v16).abs().max():.2e}, "
+          f"mean |dCoV| {(c32 - c16).abs().mean():.2e}")
+
+    times = {}
+    for critic in ("mse", "flow"):
+        a = copy.copy(args)
+        a.critic, a.bench, a.run_dir = critic, False, os.path.join("runs", f"bench_{critic}")
+        a.total_timesteps, a.checkpoint_every = 10**12, 10**9
+        it = []
+        train(a, max_iterations=4, quiet=True, iter_times=it)
+        times[critic] = float(np.median(it[1:]))  # the first iteration pays one-off allocation costs
+        print(f"{critic}: {times[critic]:.2f} s/iteration = {args.num_envs * args.num_steps / times[critic]:.0f} env steps/s")
+    print(f"flow / mse iteration time: {times['flow'] / times['mse']:.2f}x")
+
+
+def main():
+    import tyro
+
+    args = tyro.cli(Args)
+    try:
+        if args.resume:
+            ckpt = load_checkpoint(args.resume)
+            total = args.total_timesteps if "--total-timesteps" in " ".join(sys.argv) else None
+            args = Args(**{**ckpt["args"], "resume": args.resume})
+            args.actor_hidden, args.critic_hidden = tuple(args.actor_hidden), tuple(args.critic_hidden)
+            if total:
+                args.total_timesteps = total
+        check_args(args)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    if args.bench:
+        benchmark(args)
+        return
+    summary = train(args)
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,446 @@
+"""Sim-to-sim deploy of an exported Go2 policy: the robot's control loop, run in MuJoCo.
+
+    python go2_deploy.py                                 # shipped policy, flat scene, default command script
+    python go2_deploy.py --cmd 0.5 0 0 --duration 20     # one constant (vx, vy, wz) command
+    python go2_deploy.py --viewer                        # watch it, paced to the wall clock
+    MUJOCO_GL=egl python go2_deploy.py --record go2.mp4  # offscreen video (needs imageio-ffmpeg)
+
+The loop uses only what the robot's own controller has: the IMU (gyro, orientation), the joint encoders, the
+policy file and its metadata (observation layout and scales, default pose, PD gains, action scale, control
+rate). It imports nothing from the training code, and it maps joints and actuators by their Menagerie names,
+so any Go2 MJCF with torque (`motor`) actuators works. Physics and PD run at PHYSICS_HZ, the policy at the
+rate it was trained for. The base velocity in the summary is read from the simulator, for evaluation only.
+"""
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import mujoco.viewer
+import numpy as np
+import torch
+import tyro
+
+PHYSICS_HZ = 1000  # physics and PD rate; the policy rate is 1 / control_dt from the policy metadata
+ROLL_LIMIT = 0.8  # rad; beyond this, or PITCH_LIMIT, or below MIN_BASE_HEIGHT: damping mode (a fall),
+PITCH_LIMIT = 1.0  # the training env's termination limits (unitree_rl_gym)
+MIN_BASE_HEIGHT = 0.15  # m above the floor
+DAMPING_KD = 1.0  # N*m*s/rad; damping mode is kp = 0 with this kd, as in Unitree's damping mode
+FALL_HOLD_S = 1.0  # keep simulating this long in damping mode after a fall, then stop
+TRANSIENT_S = 1.0  # left out of each command segment's statistics
+DEFAULT_SCRIPT = (  # ((vx, vy, wz), seconds): walk forward, sideways, turn, stop
+    ((0.5, 0.0, 0.0), 6.0),
+    ((0.0, 0.4, 0.0), 5.0),
+    ((0.0, 0.0, 0.8), 5.0),
+    ((0.0, 0.0, 0.0), 4.0),
+)
+GO2_JOINTS = [f"{leg}_{part}_joint" for leg in ("FL", "FR", "RL", "RR") for part in ("hip", "thigh", "calf")]
+OBS_TERM_DIMS = {"base_ang_vel": 3, "projected_gravity": 3, "command": 3,
+                 "joint_pos": 12, "joint_vel": 12, "last_action": 12}
+REPO = Path(__file__).resolve().parent
+
+
+@dataclass
+class Args:
+    policy: str = str(REPO / "assets/go2/policy.pt")
+    """exported policy (TorchScript with metadata.json, format flowcritic-policy/1)"""
+    xml: str = str(REPO / "assets/go2/scene.xml")
+    """MuJoCo scene with a Go2 using Menagerie joint names and motor actuators"""
+    cmd: tuple[float, float, float] | None = None
+    """constant command VX VY WZ (m/s, m/s, rad/s); default: the built-in command script"""
+    duration: float | None = None
+    """seconds of simulated time; default: the script's length, or 20 s with --cmd"""
+    realtime: bool = False
+    """pace the loop to the wall clock and count overruns (always on with --viewer)"""
+    viewer: bool = False
+    """open the passive MuJoCo viewer"""
+    record: str | None = None
+    """write an mp4 of the run (needs an OpenGL backend, e.g. MUJOCO_GL=egl)"""
+    physics_hz: int = PHYSICS_HZ
+    """physics and PD rate; a multiple of the policy's control rate"""
+
+
+class DeployError(Exception):
+    """Bad input: reported as one line on stderr, exit status 1."""
+
+
+def load_policy(path):
+    """Load the TorchScript policy and its metadata, check them against each other, warm up the JIT."""
+    if not Path(path).is_file():
+        raise DeployError(f"policy file not found: {path}")
+    extra = {"metadata.json": ""}
+    try:
+        policy = torch.jit.load(path, map_location="cpu", _extra_files=extra)
+    except Exception as e:
+        raise DeployError(f"cannot load policy {path}: not a TorchScript file ({str(e).split('.')[0]})")
+    try:
+        meta = json.loads(extra["metadata.json"])
+    except ValueError:
+        raise DeployError(f"policy {path} has no readable metadata.json (not an exported FlowCritic policy)")
+    if not isinstance(meta, dict) or meta.get("format") != "flowcritic-policy/1":
+        raise DeployError(f"policy {path}: metadata format is not flowcritic-policy/1")
+    need = ["obs_dim", "act_dim", "joint_names", "default_joint_pos", "kp", "kd", "torque_limits",
+            "action_scale", "action_clip", "control_dt", "obs_terms"]
+    missing = [k for k in need if k not in meta]
+    if missing:
+        raise DeployError(f"policy {path}: metadata lacks {', '.join(missing)} (not a Go2 policy?)")
+    if meta["joint_names"] != GO2_JOINTS:
+        raise DeployError(f"policy {path}: joint_names are not the 12 Go2 joints in order FL, FR, RL, RR")
+    if meta["act_dim"] != len(GO2_JOINTS) or len(meta["default_joint_pos"]) != len(GO2_JOINTS) \
+            or len(meta["torque_limits"]) != len(GO2_JOINTS):
+        raise DeployError(f"policy {path}: act_dim, default_joint_pos and torque_limits must all have 12 entries")
+    for term in meta["obs_terms"]:
+        if term["name"] not in OBS_TERM_DIMS:
+            raise DeployError(f"policy {path}: observation term '{term['name']}' is not available on the robot "
+                              f"(available: {', '.join(OBS_TERM_DIMS)})")
+        if term["dim"] != OBS_TERM_DIMS[term["name"]] or len(term["scale"]) != term["dim"]:
+            raise DeployError(f"policy {path}: observation term '{term['name']}' has the wrong size")
+    obs_dim = sum(term["dim"] for term in meta["obs_terms"])
+    if obs_dim != meta["obs_dim"]:
+        raise DeployError(f"policy {path}: metadata obs_dim {meta['obs_dim']} != {obs_dim}, the sum of its obs_terms")
+    try:
+        with torch.inference_mode():
+            for _ in range(20):  # the profiling executor optimises the graph over the first calls
+                out = policy(torch.zeros(1, obs_dim))
+    except Exception as e:
+        raise DeployError(f"policy {path} does not accept observations of size {obs_dim} "
+                          f"({str(e).strip().splitlines()[-1]})")
+    if not isinstance(out, torch.Tensor) or tuple(out.shape) != (1, meta["act_dim"]):
+        shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+        raise DeployError(f"policy {path} returns {shape} for one observation, metadata says (1, {meta['act_dim']})")
+    return policy, meta
+
+
+class Go2:
+    """The robot as its controller sees it: joint encoders, IMU, joint torques, all found by name.
+
+    Also the simulator's ground truth (base height, base velocity) for the safety check and the summary.
+    """
+
+    def __init__(self, model, torque_limits):
+        def joint_id(name):
+            return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+
+        missing = [n for n in GO2_JOINTS if joint_id(n) < 0]
+        if missing:
+            raise DeployError(f"MJCF has no joint {', '.join(missing)} (a Go2 with Menagerie joint names is needed)")
+        joints = [joint_id(n) for n in GO2_JOINTS]
+        if any(model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE for j in joints):
+            raise DeployError("MJCF: the Go2 leg joints must be hinge joints")
+        self.qadr = model.jnt_qposadr[joints]
+        self.dadr = model.jnt_dofadr[joints]
+        self.q_low = np.where(model.jnt_limited[joints], model.jnt_range[joints, 0], -np.inf)
+        self.q_high = np.where(model.jnt_limited[joints], model.jnt_range[joints, 1], np.inf)
+
+        # The floating base: the free joint of the root body above the legs.
+        self.base = model.jnt_bodyid[joints[0]]
+        while model.body_parentid[self.base] != 0:
+            self.base = model.body_parentid[self.base]
+        free = [j for j in range(model.njnt) if model.jnt_bodyid[j] == self.base
+                and model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        if not free:
+            raise DeployError("MJCF: the Go2 base has no free joint")
+        self.base_qadr, self.base_dadr = model.jnt_qposadr[free[0]], model.jnt_dofadr[free[0]]
+
+        # Actuators by the joint they drive (actuator_trnid), so their order in the MJCF does not matter.
+        by_joint = {}
+        for a in range(model.nu):
+            if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT:
+                by_joint.setdefault(int(model.actuator_trnid[a, 0]), []).append(a)
+        self.act, limits = [], np.array(torque_limits, dtype=np.float64)
+        for i, (name, j) in enumerate(zip(GO2_JOINTS, joints)):
+            acts = by_joint.get(j, [])
+            if len(acts) != 1:
+                raise DeployError(f"MJCF: joint {name} has {len(acts)} actuators, needs exactly one")
+            a = acts[0]
+            aname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a)
+            if (model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE
+                    or model.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED
+                    or model.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE):
+                raise DeployError(f"MJCF: actuator {aname} on {name} is not a torque motor (it is a position/"
+                                  f"velocity servo or has dynamics); the PD runs here, so <motor> actuators are needed")
+            self.act.append(a)
+            gain = model.actuator_gear[a, 0] * model.actuator_gainprm[a, 0]
+            if model.actuator_ctrllimited[a]:
+                limits[i] = min(limits[i], gain * model.actuator_ctrlrange[a, 1], -gain * model.actuator_ctrlrange[a, 0])
+            if model.actuator_forcelimited[a]:
+                limits[i] = min(limits[i], model.actuator_gear[a, 0] * model.actuator_forcerange[a, 1])
+            if model.jnt_actfrclimited[j]:
+                limits[i] = min(limits[i], model.jnt_actfrcrange[j, 1])
+        self.act = np.array(self.act)
+        self.torque_to_ctrl = 1.0 / (model.actuator_gear[self.act, 0] * model.actuator_gainprm[self.act, 0])
+        self.torque_limits = limits
+
+        # IMU: the gyro and orientation sensors if the model has them, else the free joint (same rigid body).
+        def sensor(name, kind):
+            s = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)
+            return model.sensor_adr[s] if s >= 0 and model.sensor_type[s] == kind else None
+
+        self.gyro_adr = sensor("imu_gyro", mujoco.mjtSensor.mjSENS_GYRO)
+        self.quat_adr = sensor("imu_quat", mujoco.mjtSensor.mjSENS_FRAMEQUAT)
+        self.imu_source = ("sensors imu_gyro/imu_quat" if self.gyro_adr is not None and self.quat_adr is not None
+                           else "free joint (no imu_gyro/imu_quat sensors)")
+
+        self.collision_geoms = [g for g in range(model.ngeom) if self._on_robot(model, model.geom_bodyid[g])
+                                and (model.geom_contype[g] or model.geom_conaffinity[g])]
+
+    def _on_robot(self, model, body):
+        while body != 0 and body != self.base:
+            body = model.body_parentid[body]
+        return body == self.base
+
+    def encoders(self, data):
+        return data.qpos[self.qadr], data.qvel[self.dadr]
+
+    def imu(self, data):
+        """Angular velocity in the IMU (body) frame and orientation quaternion (w, x, y, z)."""
+        if self.gyro_adr is not None and self.quat_adr is not None:
+            return data.sensordata[self.gyro_adr:self.gyro_adr + 3], data.sensordata[self.quat_adr:self.quat_adr + 4]
+        # MuJoCo's free-joint angular velocity is in the body frame already.
+        return (data.qvel[self.base_dadr + 3:self.base_dadr + 6], data.qpos[self.base_qadr + 3:self.base_qadr + 7])
+
+    def set_torques(self, data, tau):
+        data.ctrl[self.act] = tau * self.torque_to_ctrl
+
+    def base_height(self, data):
+        return data.qpos[self.base_qadr + 2]
+
+    def base_velocity(self, data):
+        """Ground truth (vx, vy, wz) in the body frame; the free joint's linear velocity is in the world frame."""
+        v_body = np.zeros(3)
+        mujoco.mju_rotVecQuat(v_body, data.qvel[self.base_dadr:self.base_dadr + 3], inverse_quat(self.base_quat(data)))
+        return np.array([v_body[0], v_body[1], data.qvel[self.base_dadr + 5]])
+
+    def base_quat(self, data):
+        return data.qpos[self.base_qadr + 3:self.base_qadr + 7]
+
+    def stand(self, model, data, default_q):
+        """Home keyframe if any, joints at the default pose, at rest, lowest collision geom on the floor (z = 0)."""
+        key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "home")
+        if key >= 0:
+            mujoco.mj_resetDataKeyframe(model, data, key)
+        else:
+            mujoco.mj_resetData(model, data)
+        data.qpos[self.qadr] = default_q
+        data.qvel[:] = 0
+        mujoco.mj_forward(model, data)
+        g = self.collision_geoms
+        data.qpos[self.base_qadr + 2] -= np.min(data.geom_xpos[g, 2] - model.geom_rbound[g]) - 0.001
+        mujoco.mj_forward(model, data)
+
+
+def inverse_quat(quat):
+    inv = np.zeros(4)
+    mujoco.mju_negQuat(inv, quat)
+    return inv
+
+
+def projected_gravity(quat):
+    """The unit gravity vector (0, 0, -1) in the IMU frame."""
+    g = np.zeros(3)
+    mujoco.mju_rotVecQuat(g, np.array([0.0, 0.0, -1.0]), inverse_quat(quat))
+    return g
+
+
+def roll_pitch(quat):
+    w, x, y, z = quat
+    return math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)), math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+
+
+def observation(meta, gyro, quat, command, q, qdot, last_action):
+    """The policy observation: each term of meta["obs_terms"] in its order, raw value times its scale."""
+    raw = {"base_ang_vel": gyro, "projected_gravity": projected_gravity(quat), "command": command,
+           "joint_pos": q - np.asarray(meta["default_joint_pos"]), "joint_vel": qdot, "last_action": last_action}
+    return np.concatenate([np.asarray(raw[t["name"]]) * np.asarray(t["scale"]) for t in meta["obs_terms"]]
+                          ).astype(np.float32)
+
+
+def command_schedule(args, control_dt):
+    """[(cmd, start_tick, end_tick)] covering the run."""
+    if args.cmd is not None:
+        script = [(tuple(args.cmd), 20.0 if args.duration is None else args.duration)]
+    else:
+        script = list(DEFAULT_SCRIPT)
+    duration = sum(s for _, s in script) if args.duration is None else args.duration
+    if duration <= 0:
+        raise DeployError("--duration must be positive")
+    segments, t = [], 0.0
+    for i, (cmd, seconds) in enumerate(script):
+        end = duration if i == len(script) - 1 else min(t + seconds, duration)
+        segments.append((cmd, round(t / control_dt), round(end / control_dt)))
+        t = end
+        if t >= duration:
+            break
+    return [s for s in segments if s[2] > s[1]]
+
+
+def open_recorder(model, path, fps):
+    try:
+        import imageio.v2 as imageio
+        writer = imageio.get_writer(path, fps=fps, macro_block_size=1)
+    except Exception as e:
+        raise DeployError(f"cannot write video {path}: {str(e).splitlines()[0]} (mp4 needs: pip install imageio-ffmpeg)")
+    try:
+        renderer = mujoco.Renderer(model, height=480, width=640)
+    except Exception as e:
+        writer.close()
+        Path(path).unlink(missing_ok=True)
+        raise DeployError(f"--record needs an OpenGL backend and none could be created ({str(e).splitlines()[0]}); "
+                          "headless, set MUJOCO_GL=egl or MUJOCO_GL=osmesa")
+    return writer, renderer
+
+
+def run(args):
+    torch.set_num_threads(1)
+    policy, meta = load_policy(args.policy)
+    try:
+        model = mujoco.MjModel.from_xml_path(args.xml)
+    except Exception as e:
+        raise DeployError(f"cannot load MJCF {args.xml}: {' '.join(str(e).split())}")
+    robot = Go2(model, meta["torque_limits"])
+    data = mujoco.MjData(model)
+
+    control_dt = float(meta["control_dt"])
+    decimation = round(control_dt * args.physics_hz)
+    if decimation < 1 or abs(decimation / args.physics_hz - control_dt) > 1e-9:
+        raise DeployError(f"--physics-hz {args.physics_hz} is not a multiple of the policy rate {1 / control_dt:g} Hz")
+    model.opt.timestep = 1.0 / args.physics_hz
+    segments = command_schedule(args, control_dt)
+    n_ticks = segments[-1][2]
+
+    default_q = np.asarray(meta["default_joint_pos"], dtype=np.float64)
+    kp, kd = float(meta["kp"]), float(meta["kd"])
+    action_scale, action_clip = float(meta["action_scale"]), float(meta["action_clip"])
+    realtime = args.realtime or args.viewer
+
+    viewer = writer = renderer = None
+    if args.record:
+        frame_every = max(1, round(1 / (30 * control_dt)))
+        writer, renderer = open_recorder(model, args.record, fps=1 / (frame_every * control_dt))
+        camera = mujoco.MjvCamera()
+        camera.type, camera.trackbodyid = mujoco.mjtCamera.mjCAMERA_TRACKING, robot.base
+        camera.distance, camera.elevation, camera.azimuth = 1.6, -20.0, 135.0
+    if args.viewer:
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise DeployError("--viewer needs a display (no DISPLAY or WAYLAND_DISPLAY); use --record to watch headless")
+        try:
+            viewer = mujoco.viewer.launch_passive(model, data)
+        except Exception as e:
+            raise DeployError(f"--viewer cannot open a window: {str(e).splitlines()[0]}")
+
+    print(f"policy  {args.policy}  (env {meta.get('env')}, critic {meta.get('critic')}, "
+          f"step {meta.get('global_step')}, obs {meta['obs_dim']}, act {meta['act_dim']})")
+    print(f"model   {args.xml}  (IMU from {robot.imu_source})")
+    print(f"rates   physics/PD {args.physics_hz} Hz, policy {1 / control_dt:g} Hz; kp {kp:g}, kd {kd:g}, "
+          f"action scale {action_scale:g}; {'real time' if realtime else 'as fast as possible'}")
+
+    robot.stand(model, data, default_q)
+    q_target = default_q.copy()
+    last_action = np.zeros(len(GO2_JOINTS))
+    fall, fall_tick = None, None
+    log_tick, log_vel = [], []
+    inference_ms, overruns = [], 0
+    t_start = t_wall = time.perf_counter()
+    seg = 0
+    try:
+        for tick in range(n_ticks):
+            while tick >= segments[seg][2]:
+                seg += 1
+            command = np.array(segments[seg][0])
+            for sub in range(decimation):
+                mujoco.mj_step1(model, data)  # kinematics and sensors of the current state
+                q, qdot = robot.encoders(data)
+                if sub == 0:  # control tick: IMU + encoders -> observation -> policy -> joint targets
+                    gyro, quat = robot.imu(data)
+                    roll, pitch = roll_pitch(quat)
+                    if fall is None and (abs(roll) > ROLL_LIMIT or abs(pitch) > PITCH_LIMIT):
+                        fall, fall_tick = f"roll {roll:+.2f} / pitch {pitch:+.2f} rad beyond limits", tick
+                    elif fall is None and robot.base_height(data) < MIN_BASE_HEIGHT:
+                        fall, fall_tick = f"base height {robot.base_height(data):.3f} m < {MIN_BASE_HEIGHT} m", tick
+                    if fall is None:
+                        obs = observation(meta, gyro, quat, command, q, qdot, last_action)
+                        t0 = time.perf_counter()
+                        with torch.inference_mode():
+                            action = policy(torch.from_numpy(obs).unsqueeze(0))[0].numpy()
+                        inference_ms.append(1e3 * (time.perf_counter() - t0))
+                        if not np.all(np.isfinite(action)):
+                            fall, fall_tick = "policy output is not finite", tick
+                        else:
+                            last_action = np.clip(action, -action_clip, action_clip)
+                            q_target = np.clip(default_q + action_scale * last_action, robot.q_low, robot.q_high)
+                    log_tick.append(tick)
+                    log_vel.append(robot.base_velocity(data))
+                if fall is None:
+                    tau = kp * (q_target - q) - kd * qdot
+                else:  # damping mode
+                    tau = -DAMPING_KD * qdot
+                robot.set_torques(data, np.clip(tau, -robot.torque_limits, robot.torque_limits))
+                mujoco.mj_step2(model, data)
+
+            if writer is not None and tick % frame_every == 0:
+                renderer.update_scene(data, camera)
+                writer.append_data(renderer.render())
+            if viewer is not None:
+                if not viewer.is_running():
+                    break
+                viewer.sync()
+            if realtime:
+                deadline = t_wall + (tick + 1) * control_dt
+                slack = deadline - time.perf_counter()
+                if slack > 0:
+                    time.sleep(slack)
+                else:
+                    overruns += 1
+                    t_wall -= slack  # start the next period now instead of rushing to catch up
+            if fall_tick is not None and tick - fall_tick >= round(FALL_HOLD_S / control_dt):
+                break
+    except KeyboardInterrupt:
+        print("interrupted")
+    finally:
+        if writer is not None:
+            writer.close()
+            renderer.close()
+        if viewer is not None:
+            viewer.close()
+    if data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number and fall is None:
+        fall = "simulation became unstable"
+
+    sim_s = data.time
+    log_tick, log_vel = np.array(log_tick), np.array(log_vel).reshape(-1, 3)
+    skip = round(TRANSIENT_S / control_dt)
+    print(f"\n{'segment':>12} | {'command vx   vy   wz':>20} | {'achieved vx   vy   wz':>21} | {'mean |error| vx   vy   wz':>25}")
+    rows = []
+    for cmd, start, end in segments:
+        sel = (log_tick >= start + min(skip, (end - start) // 2)) & (log_tick < end)
+        if not sel.any():
+            continue
+        vel = log_vel[sel].mean(0)
+        abs_err = np.abs(log_vel[sel] - np.array(cmd)).mean(0)
+        rows.append({"cmd": [float(c) for c in cmd], "vel": [round(float(v), 4) for v in vel],
+                     "abs_err": [round(float(e), 4) for e in abs_err]})
+        span = f"{start * control_dt:.1f}-{min(end, log_tick[-1] + 1) * control_dt:.1f} s"
+        print(f"{span:>12} | {cmd[0]:+5.2f} {cmd[1]:+5.2f} {cmd[2]:+5.2f}    | {vel[0]:+5.2f} {vel[1]:+5.2f} {vel[2]:+5.2f}     |"
+              f"     {abs_err[0]:5.2f} {abs_err[1]:5.2f} {abs_err[2]:5.2f}")
+    print(f"(body-frame vx, vy in m/s, wz in rad/s; the first {TRANSIENT_S:g} s of each segment is left out as the "
+          f"transient, half of it for shorter segments)")
+    p50, p99 = (np.percentile(inference_ms, [50, 99]) if inference_ms else (float("nan"), float("nan")))
+    print(f"fall: {'no' if fall is None else f'yes at {fall_tick * control_dt:.2f} s, {fall}; damping mode'}")
+    print(f"simulated {sim_s:.2f} s in {time.perf_counter() - t_start:.2f} s wall; policy inference "
+          f"p50 {p50:.3f} ms, p99 {p99:.3f} ms over {len(inference_ms)} calls; "
+          f"overruns {overruns}{'' if realtime else ' (not paced)'}")
+    print(json.dumps({"fell": fall is not None, "sim_s": round(float(sim_s), 4), "segments": rows,
+                      "inference_ms_p50": round(float(p50), 4), "inference_ms_p99": round(float(p99), 4),
+                      "overruns": overruns}))
+    return fall is None
+
+
+if __name__ == "__main__":
+    try:
+        run(tyro.cli(Args))
+    except DeployError as e:
+        print(f"go2_deploy: error: {e}", file=sys.stderr)
+        sys.exit(1)
