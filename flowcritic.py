@@ -314,7 +314,6 @@ class FlowCritic(nn.Module):
         super().__init__()
         self.field = VelocityField(obs_dim, args.critic_hidden)
         self.args = args
-        self.old = None
 
     @torch.inference_mode()
     def evaluate(self, obs):
@@ -327,7 +326,9 @@ class FlowCritic(nn.Module):
         return truncated_mean(z, a.trunc_m), z[:, :1], coefficient_of_variation(z)
 
     def begin_update(self):
-        self.old = copy.deepcopy(self.field).requires_grad_(False)
+        # f_theta_old of Eq. 18: the field as it was at the start of the iteration's update. Set with
+        # object.__setattr__ so it is not a submodule: neither trained nor saved in checkpoints.
+        object.__setattr__(self, "old", copy.deepcopy(self.field).requires_grad_(False))
 
     def loss(self, obs, target):
         # Standard CFM pairing: a fresh prior sample and flow time per state and minibatch (Eq. 10).

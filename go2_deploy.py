@@ -69,7 +69,7 @@ class DeployError(Exception):
 
 
 def load_policy(path):
-    """Load the TorchScript policy and its metadata, check them against each other, warm up the JIT."""
+    """The TorchScript policy and its metadata, checked against each other; the JIT warmed up."""
     if not Path(path).is_file():
         raise DeployError(f"policy file not found: {path}")
     extra = {"metadata.json": ""}
@@ -83,36 +83,51 @@ def load_policy(path):
         raise DeployError(f"policy {path} has no readable metadata.json (not an exported FlowCritic policy)")
     if not isinstance(meta, dict) or meta.get("format") != "flowcritic-policy/1":
         raise DeployError(f"policy {path}: metadata format is not flowcritic-policy/1")
-    need = ["obs_dim", "act_dim", "joint_names", "default_joint_pos", "kp", "kd", "torque_limits",
-            "action_scale", "action_clip", "control_dt", "obs_terms"]
-    missing = [k for k in need if k not in meta]
-    if missing:
-        raise DeployError(f"policy {path}: metadata lacks {', '.join(missing)} (not a Go2 policy?)")
-    if meta["joint_names"] != GO2_JOINTS:
-        raise DeployError(f"policy {path}: joint_names are not the 12 Go2 joints in order FL, FR, RL, RR")
-    if meta["act_dim"] != len(GO2_JOINTS) or len(meta["default_joint_pos"]) != len(GO2_JOINTS) \
-            or len(meta["torque_limits"]) != len(GO2_JOINTS):
-        raise DeployError(f"policy {path}: act_dim, default_joint_pos and torque_limits must all have 12 entries")
-    for term in meta["obs_terms"]:
-        if term["name"] not in OBS_TERM_DIMS:
-            raise DeployError(f"policy {path}: observation term '{term['name']}' is not available on the robot "
-                              f"(available: {', '.join(OBS_TERM_DIMS)})")
-        if term["dim"] != OBS_TERM_DIMS[term["name"]] or len(term["scale"]) != term["dim"]:
-            raise DeployError(f"policy {path}: observation term '{term['name']}' has the wrong size")
-    obs_dim = sum(term["dim"] for term in meta["obs_terms"])
-    if obs_dim != meta["obs_dim"]:
-        raise DeployError(f"policy {path}: metadata obs_dim {meta['obs_dim']} != {obs_dim}, the sum of its obs_terms")
+    try:
+        check_metadata(meta)
+    except KeyError as e:
+        raise DeployError(f"policy {path}: metadata lacks {e} (not a Go2 policy?)")
+    except (TypeError, ValueError) as e:
+        raise DeployError(f"policy {path}: metadata {e}")
+    try:
+        policy = torch.jit.optimize_for_inference(torch.jit.freeze(policy.eval()))
+    except Exception:
+        pass  # an unfreezable module still runs, only a little slower
     try:
         with torch.inference_mode():
             for _ in range(20):  # the profiling executor optimises the graph over the first calls
-                out = policy(torch.zeros(1, obs_dim))
+                out = policy(torch.zeros(1, meta["obs_dim"]))
     except Exception as e:
-        raise DeployError(f"policy {path} does not accept observations of size {obs_dim} "
+        raise DeployError(f"policy {path} does not accept observations of size {meta['obs_dim']} "
                           f"({str(e).strip().splitlines()[-1]})")
     if not isinstance(out, torch.Tensor) or tuple(out.shape) != (1, meta["act_dim"]):
         shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
         raise DeployError(f"policy {path} returns {shape} for one observation, metadata says (1, {meta['act_dim']})")
     return policy, meta
+
+
+def check_metadata(meta):
+    """Raise KeyError (a missing field) or ValueError on metadata that go2_deploy cannot run with."""
+    for key in ("obs_dim", "act_dim", "joint_names", "default_joint_pos", "kp", "kd", "torque_limits",
+                "action_scale", "action_clip", "control_dt", "obs_terms"):
+        if key not in meta:
+            raise KeyError(key)
+    if meta["joint_names"] != GO2_JOINTS:
+        raise ValueError("joint_names are not the 12 Go2 joints in the order FL, FR, RL, RR x hip, thigh, calf")
+    if meta["act_dim"] != 12 or np.shape(meta["default_joint_pos"]) != (12,) or np.shape(meta["torque_limits"]) != (12,):
+        raise ValueError("act_dim, default_joint_pos and torque_limits must all have 12 entries")
+    [float(meta[k]) for k in ("kp", "kd", "action_scale", "action_clip", "control_dt")]
+    np.asarray(meta["default_joint_pos"] + meta["torque_limits"], dtype=np.float64)
+    for term in meta["obs_terms"]:
+        if term["name"] not in OBS_TERM_DIMS:
+            raise ValueError(f"observation term {term['name']!r} is not available on the robot "
+                             f"(available: {', '.join(OBS_TERM_DIMS)})")
+        if term["dim"] != OBS_TERM_DIMS[term["name"]] or np.shape(term["scale"]) != (term["dim"],):
+            raise ValueError(f"observation term {term['name']!r} has the wrong size")
+        np.asarray(term["scale"], dtype=np.float64)
+    obs_dim = sum(term["dim"] for term in meta["obs_terms"])
+    if obs_dim != meta["obs_dim"]:
+        raise ValueError(f"obs_dim {meta['obs_dim']} != {obs_dim}, the sum of its obs_terms")
 
 
 class Go2:
@@ -294,6 +309,29 @@ def open_recorder(model, path, fps):
     return writer, renderer
 
 
+def segment_stats(segments, log_tick, log_vel, control_dt):
+    """Mean achieved velocity and mean |error| per command segment, after its first TRANSIENT_S."""
+    rows, skip = [], round(TRANSIENT_S / control_dt)
+    for cmd, start, end in segments:
+        sel = (log_tick >= start + min(skip, (end - start) // 2)) & (log_tick < end)
+        if sel.any():
+            vel, abs_err = log_vel[sel].mean(0), np.abs(log_vel[sel] - np.array(cmd)).mean(0)
+            rows.append({"cmd": [float(c) for c in cmd], "vel": [round(float(v), 4) for v in vel],
+                         "abs_err": [round(float(e), 4) for e in abs_err],
+                         "span": f"{start * control_dt:.1f}-{(log_tick[sel][-1] + 1) * control_dt:.1f}"})
+    return rows
+
+
+def print_table(rows):
+    print(f"\n{'segment':>11} | {'command':^20} | {'achieved':^20} | {'mean abs error':^20}")
+    print(f"{'s':>11} | " + " | ".join(f"{'vx':>6} {'vy':>6} {'wz':>6}" for _ in range(3)))
+    for r in rows:
+        print(f"{r['span']:>11} | " + " | ".join(" ".join(f"{v:{fmt}}" for v in r[k]) for k, fmt in
+                                                  (("cmd", "+6.2f"), ("vel", "+6.2f"), ("abs_err", "6.2f"))))
+    print(f"(body frame; vx, vy in m/s, wz in rad/s; the first {TRANSIENT_S:g} s of each segment, half of a "
+          "shorter one, is left out as the transient)")
+
+
 def run(args):
     torch.set_num_threads(1)
     policy, meta = load_policy(args.policy)
@@ -344,7 +382,7 @@ def run(args):
     fall, fall_tick = None, None
     log_tick, log_vel = [], []
     inference_ms, overruns = [], 0
-    t_start = t_wall = time.perf_counter()
+    t_start = t_period0 = time.perf_counter()
     seg = 0
     try:
         for tick in range(n_ticks):
@@ -357,7 +395,9 @@ def run(args):
                 if sub == 0:  # control tick: IMU + encoders -> observation -> policy -> joint targets
                     gyro, quat = robot.imu(data)
                     roll, pitch = roll_pitch(quat)
-                    if fall is None and (abs(roll) > ROLL_LIMIT or abs(pitch) > PITCH_LIMIT):
+                    if fall is None and data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+                        fall, fall_tick = "the simulation became unstable", tick
+                    elif fall is None and (abs(roll) > ROLL_LIMIT or abs(pitch) > PITCH_LIMIT):
                         fall, fall_tick = f"roll {roll:+.2f} / pitch {pitch:+.2f} rad beyond limits", tick
                     elif fall is None and robot.base_height(data) < MIN_BASE_HEIGHT:
                         fall, fall_tick = f"base height {robot.base_height(data):.3f} m < {MIN_BASE_HEIGHT} m", tick
@@ -389,13 +429,13 @@ def run(args):
                     break
                 viewer.sync()
             if realtime:
-                deadline = t_wall + (tick + 1) * control_dt
+                deadline = t_period0 + (tick + 1) * control_dt
                 slack = deadline - time.perf_counter()
                 if slack > 0:
                     time.sleep(slack)
                 else:
                     overruns += 1
-                    t_wall -= slack  # start the next period now instead of rushing to catch up
+                    t_period0 -= slack  # start the next period now instead of rushing to catch up
             if fall_tick is not None and tick - fall_tick >= round(FALL_HOLD_S / control_dt):
                 break
     except KeyboardInterrupt:
@@ -406,35 +446,18 @@ def run(args):
             renderer.close()
         if viewer is not None:
             viewer.close()
-    if data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number and fall is None:
-        fall = "simulation became unstable"
-
-    sim_s = data.time
-    log_tick, log_vel = np.array(log_tick), np.array(log_vel).reshape(-1, 3)
-    skip = round(TRANSIENT_S / control_dt)
-    print(f"\n{'segment':>12} | {'command vx   vy   wz':>20} | {'achieved vx   vy   wz':>21} | {'mean |error| vx   vy   wz':>25}")
-    rows = []
-    for cmd, start, end in segments:
-        sel = (log_tick >= start + min(skip, (end - start) // 2)) & (log_tick < end)
-        if not sel.any():
-            continue
-        vel = log_vel[sel].mean(0)
-        abs_err = np.abs(log_vel[sel] - np.array(cmd)).mean(0)
-        rows.append({"cmd": [float(c) for c in cmd], "vel": [round(float(v), 4) for v in vel],
-                     "abs_err": [round(float(e), 4) for e in abs_err]})
-        span = f"{start * control_dt:.1f}-{min(end, log_tick[-1] + 1) * control_dt:.1f} s"
-        print(f"{span:>12} | {cmd[0]:+5.2f} {cmd[1]:+5.2f} {cmd[2]:+5.2f}    | {vel[0]:+5.2f} {vel[1]:+5.2f} {vel[2]:+5.2f}     |"
-              f"     {abs_err[0]:5.2f} {abs_err[1]:5.2f} {abs_err[2]:5.2f}")
-    print(f"(body-frame vx, vy in m/s, wz in rad/s; the first {TRANSIENT_S:g} s of each segment is left out as the "
-          f"transient, half of it for shorter segments)")
-    p50, p99 = (np.percentile(inference_ms, [50, 99]) if inference_ms else (float("nan"), float("nan")))
-    print(f"fall: {'no' if fall is None else f'yes at {fall_tick * control_dt:.2f} s, {fall}; damping mode'}")
-    print(f"simulated {sim_s:.2f} s in {time.perf_counter() - t_start:.2f} s wall; policy inference "
-          f"p50 {p50:.3f} ms, p99 {p99:.3f} ms over {len(inference_ms)} calls; "
-          f"overruns {overruns}{'' if realtime else ' (not paced)'}")
-    print(json.dumps({"fell": fall is not None, "sim_s": round(float(sim_s), 4), "segments": rows,
-                      "inference_ms_p50": round(float(p50), 4), "inference_ms_p99": round(float(p99), 4),
-                      "overruns": overruns}))
+    p50, p99 = np.percentile(inference_ms, [50, 99]) if inference_ms else (None, None)
+    rows = segment_stats(segments, np.array(log_tick), np.array(log_vel).reshape(-1, 3), control_dt)
+    print_table(rows)
+    print(f"fall: {'no' if fall is None else f'yes at {fall_tick * control_dt:.2f} s, {fall}; then damping mode'}")
+    if inference_ms:
+        print(f"policy inference: p50 {p50:.3f} ms, p99 {p99:.3f} ms over {len(inference_ms)} calls")
+    print(f"simulated {data.time:.2f} s in {time.perf_counter() - t_start:.2f} s wall"
+          + (f"; {overruns} overruns of the {1e3 * control_dt:g} ms control period" if realtime else " (not paced)"))
+    print(json.dumps({"fell": fall is not None, "sim_s": round(float(data.time), 4),
+                      "segments": [{k: r[k] for k in ("cmd", "vel", "abs_err")} for r in rows],
+                      "inference_ms_p50": None if p50 is None else round(float(p50), 4),
+                      "inference_ms_p99": None if p99 is None else round(float(p99), 4), "overruns": overruns}))
     return fall is None
 
 

@@ -16,7 +16,7 @@
     <default class="go2">
       <geom contype="1" conaffinity="0" condim="3" friction="0.6" margin="0.001"
             rgba="0.25 0.25 0.28 1"/>
-      <joint damping="0.01" armature="0.01" frictionloss="0.1"/>
+      <joint damping="0.01" armature="0.01"/>
       <site group="5"/>
       <default class="abduction">
         <joint axis="1 0 0" range="-1.0472 1.0472"/>

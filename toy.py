@@ -1,0 +1,238 @@
+"""Single-step value estimation (the paper's Sec. V-A, Fig. 3): point estimate vs FlowCritic.
+
+States s ~ U([-3, 3]^2), one step, return = reward; rewards inside |s| <= 1 carry heavy-tailed noise
+(a 20 % component with sigma = 10). Both critics have the same MLP and see the same (s, r) pairs
+from [-2, 2]^2: an MSE regression, and a velocity field trained with flow matching whose value is
+the truncated mean of n ODE samples, with the CoV from the same samples.
+
+    python toy.py                      # 3 seeds, writes toy.png, prints the table, last line JSON
+    python toy.py --quick --out /tmp   # seconds; what the test runs
+
+Single step, so the flow target z_hat is the sampled reward itself: nothing is bootstrapped and
+the old-network velocity clipping (Eq. 20) has nothing to stabilise; the loss is plain CFM.
+"""
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from flowcritic import VelocityField, coefficient_of_variation, flow_matching_loss, flow_path, mlp, sample_returns, truncated_mean
+
+
+@dataclass
+class Args:
+    seeds: int = 3
+    """number of seeds (1..seeds); the table shows mean and std over them"""
+    n_samples: int = 10
+    """n: ODE samples per state for the value and the CoV (Table I)"""
+    trunc_m: int = 1
+    """m: largest samples dropped by the truncated estimator (Table I)"""
+    hidden: tuple[int, ...] = (256, 256, 256)
+    """MLP widths of both critics (ReLU); the paper's control-task critic is 512x4"""
+    n_data: int = 20_000
+    """training pairs (s, r), s ~ U([-2, 2]^2), drawn once per seed"""
+    steps: int = 3000
+    """Adam steps for each critic (same minibatches for both)"""
+    batch_size: int = 256
+    """minibatch size"""
+    learning_rate: float = 5e-4
+    """Adam learning rate (Table I)"""
+    max_grad_norm: float = 1.0
+    """gradient-norm clip (Table I)"""
+    ode_steps: int = 5
+    """Euler steps of the sampling ODE (paper: 5)"""
+    grid: int = 61
+    """evaluation grid points per axis over [-3, 3]"""
+    out: str = "."
+    """folder for toy.png"""
+    quick: bool = False
+    """tiny run for the test: 2 seeds, 150 steps, 31x31 grid"""
+    threads: int = 1
+    """torch CPU threads (one is fastest for these small matmuls on a shared CPU)"""
+    seed_offset: int = 0
+    """seeds are seed_offset + 1 .. seed_offset + seeds"""
+
+
+# ----------------------------------------------------------------------------- the environment (Eq. 28-29)
+MU1, MU2, ELL = (0.8, 0.8), (-0.8, -0.8), 0.5
+EPS_MIX, SIGMA1, SIGMA2, SIGMA3 = 0.2, 0.05, 10.0, 0.01
+EXTRA_N, EXTRA_M = 30, 3  # the paper's best ablation pair (Fig. 6c)
+
+
+def v_star(s):
+    d1 = ((s - torch.tensor(MU1)) ** 2).sum(-1)
+    d2 = ((s - torch.tensor(MU2)) ** 2).sum(-1)
+    return 1.5 * torch.exp(-d1 / (2 * ELL**2)) - 1.5 * torch.exp(-d2 / (2 * ELL**2))
+
+
+def sample_reward(s, k=None):
+    """r ~ (1 - eps) N(V*, s1^2) + eps N(V*, s2^2) inside |s| <= 1, N(V*, s3^2) elsewhere; [B] or [B, k]."""
+    shape = s.shape[:1] if k is None else (s.shape[0], k)
+    v = v_star(s) if k is None else v_star(s)[:, None].expand(shape)
+    noisy = s.norm(dim=-1) <= 1.0
+    noisy = noisy if k is None else noisy[:, None].expand(shape)
+    sigma = torch.where(torch.rand(shape) < EPS_MIX, SIGMA2, SIGMA1)
+    sigma = torch.where(noisy, sigma, torch.full(shape, SIGMA3))
+    return v + sigma * torch.randn(shape)
+
+
+def regions(s):
+    """Masks: the noisy disc |s| <= 1, the quiet rest of the training box, and outside the box."""
+    noisy = s.norm(dim=-1) <= 1.0
+    inside = (s.abs() <= 2.0).all(-1)
+    return {"noisy": noisy, "quiet": inside & ~noisy, "ood": ~inside}
+
+
+# ----------------------------------------------------------------------------- training
+
+def train(args, seed):
+    torch.manual_seed(seed)
+    s = torch.rand(args.n_data, 2) * 4 - 2
+    r = sample_reward(s)
+    point = mlp([2, *args.hidden, 1], nn.ReLU)
+    field = VelocityField(2, args.hidden)
+    opt_point = torch.optim.Adam(point.parameters(), lr=args.learning_rate)
+    opt_field = torch.optim.Adam(field.parameters(), lr=args.learning_rate)
+    for step in range(args.steps):
+        mb = torch.randint(0, args.n_data, (args.batch_size,))
+        mb_s, mb_r = s[mb], r[mb]
+
+        loss = ((point(mb_s).squeeze(-1) - mb_r) ** 2).mean()
+        opt_point.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(point.parameters(), args.max_grad_norm)
+        opt_point.step()
+
+        # CFM (Eq. 18 without the clip): a fresh prior sample and flow time per pair and step
+        eps, t = torch.randn_like(mb_r), torch.rand_like(mb_r)
+        o, u = flow_path(eps, mb_r, t)
+        loss = flow_matching_loss(field(mb_s, o, t), None, u, None)
+        opt_field.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(field.parameters(), args.max_grad_norm)
+        opt_field.step()
+    return point, field
+
+
+@torch.inference_mode()
+def evaluate(args, point, field, grid):
+    """Per grid state: every estimator's value and spread. The oracle rows use samples of the true
+    reward distribution in place of the flow's, i.e. what a perfectly learned flow would give."""
+    n, m = args.n_samples, args.trunc_m
+    n_max = max(n, EXTRA_N)
+    z = sample_returns(field, grid, torch.randn(grid.shape[0], n_max), args.ode_steps)
+    y = sample_reward(grid, n_max)
+    out = {"point": point(grid).squeeze(-1)}
+    for name, samples in (("flow", z), ("oracle", y)):
+        out[f"{name} n={n} m={m}"] = truncated_mean(samples[:, :n], m)
+        out[f"{name} n={n} m=0"] = truncated_mean(samples[:, :n], 0)
+        out[f"{name} n={EXTRA_N} m={EXTRA_M}"] = truncated_mean(samples[:, :EXTRA_N], EXTRA_M)
+        out[f"{name} median n={n}"] = samples[:, :n].median(-1).values
+        out[f"{name} cov n={n}"] = coefficient_of_variation(samples[:, :n])
+        out[f"{name} std n={n}"] = samples[:, :n].std(-1, unbiased=False)
+    return out
+
+
+# ----------------------------------------------------------------------------- report
+
+def plot(path, args, xs, err_point, err_flow, cov):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    g = len(xs)
+    extent = (xs[0], xs[-1], xs[0], xs[-1])
+    vmax = float(max(err_point.max(), err_flow.max()))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    panels = (
+        (err_point, "(a) |V_point - V*| (MSE regression)", dict(vmin=0, vmax=vmax, cmap="viridis")),
+        (err_flow, f"(b) |V_flow - V*| (truncated mean, n={args.n_samples}, m={args.trunc_m})",
+         dict(vmin=0, vmax=vmax, cmap="viridis")),
+        (cov, f"(c) CoV of FlowCritic (n={args.n_samples}), log scale",
+         dict(norm=LogNorm(vmin=max(float(cov.min()), 1e-3), vmax=float(cov.max())), cmap="magma")),
+    )
+    theta = np.linspace(0, 2 * np.pi, 200)
+    for ax, (img, title, kw) in zip(axes, panels):
+        im = ax.imshow(img.reshape(g, g), origin="lower", extent=extent, interpolation="nearest", **kw)
+        ax.plot(np.cos(theta), np.sin(theta), "w--", lw=1.2, label="|s| = 1 (noisy)")
+        ax.plot([-2, 2, 2, -2, -2], [-2, -2, 2, 2, -2], "w-", lw=1.2, label="training box")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    axes[0].legend(loc="lower right", fontsize=7, facecolor="gray", framealpha=0.6)
+    fig.suptitle(f"Single-step environment, mean over {args.seeds} seeds, MLP {list(args.hidden)} ReLU, "
+                 f"{args.steps} Adam steps x {args.batch_size}", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(args: Optional[Args] = None):
+    import tyro
+
+    args = args or tyro.cli(Args)
+    if args.quick:
+        args.seeds, args.steps, args.n_data, args.grid = 2, 150, 4096, 31
+    torch.set_num_threads(args.threads)
+    start = time.time()
+    xs = np.linspace(-3, 3, args.grid)
+    gx, gy = np.meshgrid(xs, xs)
+    grid = torch.tensor(np.stack([gx.ravel(), gy.ravel()], -1), dtype=torch.float32)
+    masks = regions(grid)
+    truth = v_star(grid)
+
+    stats, maps = {}, {"err_point": 0.0, "err_flow": 0.0, "cov": 0.0}
+    main_flow = f"flow n={args.n_samples} m={args.trunc_m}"
+    for seed in range(args.seed_offset + 1, args.seed_offset + args.seeds + 1):
+        t0 = time.time()
+        point, field = train(args, seed)
+        est = evaluate(args, point, field, grid)
+        for key, v in est.items():
+            if " cov " in key or " std " in key:
+                rows = {f"{key} (mean)": v}
+                if " cov " in key:
+                    rows[f"{key} (median)"] = v
+            else:
+                rows = {f"|err| {key}": (v - truth).abs(), f"bias {key}": v - truth}
+            for row, val in rows.items():
+                reduce = torch.median if row.endswith("(median)") else torch.mean
+                stats.setdefault(row, []).append([float(reduce(val[mk])) for mk in masks.values()])
+        maps["err_point"] = maps["err_point"] + (est["point"] - truth).abs().numpy() / args.seeds
+        maps["err_flow"] = maps["err_flow"] + (est[main_flow] - truth).abs().numpy() / args.seeds
+        maps["cov"] = maps["cov"] + est[f"flow cov n={args.n_samples}"].numpy() / args.seeds
+        print(f"seed {seed}: {time.time() - t0:.1f} s", flush=True)
+
+    names = list(masks)
+    print(f"\nmean +- std over {args.seeds} seeds; grid {args.grid}x{args.grid} over [-3, 3]^2 "
+          f"({', '.join(f'{k}: {int(v.sum())} states' for k, v in masks.items())})")
+    print("'oracle' = the same estimator on samples of the true reward distribution (a perfect flow)")
+    print(f"{'':34s}" + "".join(f"{k:>18s}" for k in names))
+    for row, vals in stats.items():
+        a = np.array(vals)
+        print(f"{row:34s}" + "".join(f"{mu:10.3f} +-{sd:6.3f}" for mu, sd in zip(a.mean(0), a.std(0))))
+
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, "toy.png")
+    plot(path, args, xs, maps["err_point"], maps["err_flow"], maps["cov"])
+    print(f"\nfigure: {path}; total {time.time() - start:.1f} s")
+
+    def summary(row):
+        return {k: float(v) for k, v in zip(names, np.array(stats[row]).mean(0))}
+
+    result = {"err_point": summary("|err| point"), "err_flow": summary(f"|err| {main_flow}"),
+              "cov": summary(f"flow cov n={args.n_samples} (mean)")}
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
