@@ -6,13 +6,13 @@
 
 The built-in tasks reproduce Gymnasium's <Name>-v5 at default arguments (same XML from the installed
 gymnasium package, observation, reward, termination, reset noise, frame skip, 1000-step limit);
-test_flowcritic.py checks this step by step against Gymnasium. No rendering.
+test_flowcritic.py checks this step by step against Gymnasium. CPU only, no rendering.
 """
 import argparse
-import copy
+import ctypes
+import glob
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import gymnasium as gym
 import mujoco
@@ -25,48 +25,186 @@ UNSTABLE_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.m
                                        mujoco.mjtWarning.mjWARN_BADQACC)]
 
 
-class MujocoVecEnv:
-    """N copies of one MuJoCo model, one mjData each, stepped by a persistent pool of threads.
+# ---------------------------------------------------------------- MuJoCo's C batch API (mjbatch.h)
+class _BatchConfig(ctypes.Structure):
+    _fields_ = [("nthread", ctypes.c_int), ("persistent", ctypes.c_ubyte)]
 
-    mj_step releases the GIL, so plain threads over slices of the batch use every core. After each
-    physics step the mjData arrays named in `fields` are gathered into batched numpy arrays
-    (`self.qpos` [N, nq], `self.cfrc_ext` [N, nbody, 6], ...), and the task computes observation,
-    reward terms and termination on those arrays, vectorised over the batch.
+
+def _libmujoco():
+    """The libmujoco the mujoco package itself loaded, with the mjb_* signatures declared."""
+    pkg = os.path.dirname(mujoco.__file__)
+    path = (glob.glob(os.path.join(pkg, "libmujoco.so*")) + glob.glob(os.path.join(pkg, "libmujoco*.dylib"))
+            + glob.glob(os.path.join(pkg, "mujoco.dll")))[0]
+    lib = ctypes.CDLL(path)
+    P, I = ctypes.c_void_p, ctypes.c_int
+    IP = ctypes.POINTER(ctypes.c_int)
+    for name, res, args in [
+        ("mjb_defaultConfig", None, [ctypes.POINTER(_BatchConfig)]),
+        ("mjb_makeBatch", P, [P, I, ctypes.POINTER(_BatchConfig), ctypes.c_char_p, I]),
+        ("mjb_deleteBatch", None, [P]), ("mjb_nstate", I, [P]), ("mjb_state", P, [P]),
+        ("mjb_stateComponent", P, [P, I, IP]), ("mjb_warning", P, [P]), ("mjb_status", P, [P]),
+        ("mjb_error", ctypes.c_char_p, [P, I]), ("mjb_step", I, [P, P, I, I, I]), ("mjb_forward", I, [P, P, I, I]),
+        ("mjb_reset", I, [P, P, I, P, I]), ("mjb_output", P, [P, ctypes.c_char_p, IP, IP]),
+        ("mjb_expand", P, [P, ctypes.c_char_p, IP, IP]), ("mjb_setConst", I, [P, P, I]),
+        ("mjb_apply", I, [P, P, I, P, P, I]),
+    ]:
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = res, args
+    return lib
+
+
+class Batch:
+    """N simulations of one model, one mjData each, stepped by MuJoCo's C batch API on its own threads.
+
+    mujoco.batch.Batch wraps the same C API, but cannot run mj_rnePostConstraint after a step, which
+    Gymnasium's MujocoEnv does (cfrc_ext in Ant's and Humanoid's observations); mjb_apply can, so the
+    few calls used here are bound directly. Results are bit-identical to mj_step on one MjData per env.
+    `bind(name)` gives state fields (qpos, qvel, ctrl, ...) as writable (N, ...) views of the state
+    rows and derived fields (xpos, sensordata, ...) as read-only views, refreshed after every call;
+    `expand(name)` gives per-env model parameters (domain randomisation), writable.
+    """
+
+    lib = None
+
+    def __init__(self, model, num_envs, nthread):
+        if Batch.lib is None:
+            Batch.lib = _libmujoco()
+        self.model, self.num_envs = model, num_envs
+        config = _BatchConfig()
+        self.lib.mjb_defaultConfig(ctypes.byref(config))
+        config.nthread, config.persistent = nthread, 1
+        error = ctypes.create_string_buffer(1000)
+        self._b = self.lib.mjb_makeBatch(model._address, num_envs, ctypes.byref(config), error, len(error))
+        if not self._b:
+            raise RuntimeError(f"mjb_makeBatch: {error.value.decode()}")
+        self._data = mujoco.MjData(model)  # shapes and dtypes of the fields
+        nstate = self.lib.mjb_nstate(self._b)
+        self.state = self._array(self.lib.mjb_state(self._b), np.float64, (num_envs, nstate))
+        nwarning = len(self._data.warning.number)
+        self.warning = self._array(self.lib.mjb_warning(self._b), np.int32, (num_envs, nwarning, 2))[..., 1]
+        self.status = self._array(self.lib.mjb_status(self._b), np.int32, (num_envs,))
+        # Gymnasium's do_simulation calls mj_rnePostConstraint(m, d) after mj_step; mjb_apply passes
+        # (m, d, sim, arg), and the two extra register arguments are ignored by the callee.
+        self._rne_post = ctypes.cast(self.lib.mj_rnePostConstraint, ctypes.c_void_p)
+
+    def _array(self, ptr, dtype, shape):
+        buf = (ctypes.c_char * (int(np.prod(shape)) * np.dtype(dtype).itemsize)).from_address(ptr)
+        buf.owner = self  # the batch owns the memory: keep it alive while any view is
+        return np.frombuffer(buf, dtype=dtype).reshape(shape)
+
+    def bind(self, name):
+        """A state field as a writable (N, ...) view of the state rows, else a read-only derived field."""
+        shape = np.shape(getattr(self._data, name))
+        components = {"qpos": mujoco.mjtState.mjSTATE_QPOS, "qvel": mujoco.mjtState.mjSTATE_QVEL,
+                      "act": mujoco.mjtState.mjSTATE_ACT, "ctrl": mujoco.mjtState.mjSTATE_CTRL,
+                      "qfrc_applied": mujoco.mjtState.mjSTATE_QFRC_APPLIED,
+                      "xfrc_applied": mujoco.mjtState.mjSTATE_XFRC_APPLIED, "time": mujoco.mjtState.mjSTATE_TIME}
+        if name in components:
+            size = ctypes.c_int()
+            ptr = self.lib.mjb_stateComponent(self._b, int(components[name]), ctypes.byref(size))
+            offset = (ptr - self.lib.mjb_state(self._b)) // 8
+            return self.state[:, offset:offset + size.value].reshape((self.num_envs,) + shape)
+        size, elem = ctypes.c_int(), ctypes.c_int()
+        ptr = self.lib.mjb_output(self._b, name.encode(), ctypes.byref(size), ctypes.byref(elem))
+        if not ptr:
+            raise ValueError(f"{name} is not an mjData field the batch can output")
+        out = self._array(ptr, np.asarray(getattr(self._data, name)).dtype, (self.num_envs,) + shape)
+        out.flags.writeable = False
+        return out
+
+    def expand(self, name):
+        """Per-env values of an MjModel field, (N, ...), writable; call set_const() after mass/inertia edits."""
+        size, elem = ctypes.c_int(), ctypes.c_int()
+        ptr = self.lib.mjb_expand(self._b, name.encode(), ctypes.byref(size), ctypes.byref(elem))
+        if not ptr:
+            raise ValueError(f"{name} is not an MjModel field the batch can expand")
+        template = np.asarray(getattr(self.model, name))
+        return self._array(ptr, template.dtype, (self.num_envs,) + template.shape)
+
+    def _ids(self, ids):
+        if ids is None:
+            return None, 0, None
+        ids = np.ascontiguousarray(ids, dtype=np.int32)
+        # The C API aborts the process on bad ids, so check here: sorted, unique, in range.
+        if ids.ndim != 1 or (len(ids) and (ids[0] < 0 or ids[-1] >= self.num_envs or (np.diff(ids) <= 0).any())):
+            raise ValueError(f"env ids must be sorted, unique and in [0, {self.num_envs}), got {ids}")
+        return ids.ctypes.data, len(ids), ids
+
+    def _check(self, nfail):
+        if nfail:
+            bad = np.flatnonzero(self.status)
+            raise RuntimeError(f"MuJoCo failed in envs {bad[:10].tolist()}: {self.lib.mjb_error(self._b, int(bad[0])).decode()}")
+
+    def step(self, nstep, ids=None):
+        """nstep mj_step calls per env; returns the number of envs MuJoCo raised an error in (see status)."""
+        if nstep < 1:
+            raise ValueError("nstep must be positive")
+        ptr, n, _keep = self._ids(ids)
+        return self.lib.mjb_step(self._b, ptr, n, nstep, int(mujoco.mjtStage.mjSTAGE_NONE))
+
+    def rne_post_constraint(self, ids=None):
+        ptr, n, _keep = self._ids(ids)
+        self._check(self.lib.mjb_apply(self._b, ptr, n, self._rne_post, None, 0))
+        # A call with no stages only copies the derived fields out, which mjb_apply does not.
+        self._check(self.lib.mjb_forward(self._b, ptr, n, int(mujoco.mjtStage.mjSTAGE_NONE)))
+
+    def forward(self, ids=None):
+        ptr, n, _keep = self._ids(ids)
+        self._check(self.lib.mjb_forward(self._b, ptr, n, int(mujoco.mjtStage.mjSTAGE_ACC)))
+
+    def reset(self, ids=None):
+        """mj_resetData, without mj_forward: the caller writes the new state, then calls forward()."""
+        ptr, n, _keep = self._ids(ids)
+        self._check(self.lib.mjb_reset(self._b, ptr, n, None, int(mujoco.mjtStage.mjSTAGE_NONE)))
+
+    def set_const(self, ids=None):
+        ptr, n, _keep = self._ids(ids)
+        self._check(self.lib.mjb_setConst(self._b, ptr, n))
+
+    def close(self):
+        if getattr(self, "_b", None):
+            self.lib.mjb_deleteBatch(self._b)
+            self._b = None
+
+    __del__ = close
+
+
+# ---------------------------------------------------------------- batched env base
+class MujocoVecEnv:
+    """N copies of one MuJoCo model stepped as a Batch, with Gymnasium's MujocoEnv semantics per env.
+
+    The task reads batched arrays named like MjData's: `self.qpos` [N, nq], `self.qvel`, `self.ctrl`
+    (state, writable) and the derived fields listed in `fields` (`self.xpos` [N, nbody, 3],
+    `self.cfrc_ext` [N, nbody, 6], ...), and computes observation, reward terms and termination on
+    them, vectorised over the batch.
 
     A task subclass sets `xml`, `frame_skip`, `fields` and defines `observation`, `reward_terms`,
     `terminated` and `reset_state`; it may override `pre_step` (quantities needed from before the
-    physics step), `physics_step` (e.g. a PD loop at the physics rate), `critic_observation` and
-    `export_metadata`. For per-env model parameters (domain randomisation) call `use_per_env_models()`
-    and edit `self.models[i]`; all models must keep the same sizes.
+    physics step), `physics_step` (e.g. a PD loop at the physics rate: set self.ctrl, then
+    self.batch.step(1), repeated), `critic_observation` and `export_metadata`. Per-env model
+    parameters (friction, masses) are `self.batch.expand("geom_friction")` and the like.
     """
 
     xml: str = ""
     frame_skip: int = 1
     max_episode_steps: int = 1000
-    fields: tuple = ("qpos", "qvel")
-    post_constraint: bool = False  # compute cfrc_ext/cacc after each step, as Gymnasium's MujocoEnv does
+    fields: tuple = ()  # derived mjData fields the task reads, beyond the state (qpos, qvel, ctrl)
+    post_constraint: bool = False  # mj_rnePostConstraint after each step (cfrc_ext), as Gymnasium does
     num_threads: int = os.cpu_count() or 1
 
     def __init__(self, num_envs, seed=0, device="cpu"):
         self.name = type(self).__name__
         self.num_envs, self.device = num_envs, torch.device(device)
-        self.model = mujoco.MjModel.from_xml_path(self.xml)
-        self.models = [self.model] * num_envs
-        self.datas = [mujoco.MjData(self.model) for _ in range(num_envs)]
+        self.model = self.load_model()
+        self.batch = Batch(self.model, num_envs, self.num_threads)
         self.dt = self.model.opt.timestep * self.frame_skip
         self.init_qpos = self.model.qpos0.copy()
         self.init_qvel = np.zeros(self.model.nv)
         # One generator per env seeded seed+i, like Gymnasium's vector envs: env i's resets equal
         # gymnasium.make(...).reset(seed=seed+i) followed by unseeded resets.
         self.rngs = [np.random.default_rng(seed + i) for i in range(num_envs)]
-
-        d0 = self.datas[0]
-        for f in self.fields:
-            setattr(self, f, np.zeros((num_envs,) + getattr(d0, f).shape))
-        self.warnings = np.zeros((num_envs, len(d0.warning.number)), dtype=np.int64)
-        self.ctrl = np.zeros((num_envs, self.model.nu))
-        self._pool = ThreadPoolExecutor(self.num_threads) if self.num_threads > 1 and num_envs > 1 else None
-        self._build_rows()
+        for name in ("qpos", "qvel", "ctrl") + tuple(self.fields):
+            setattr(self, name, self.batch.bind(name))
 
         ctrlrange = self.model.actuator_ctrlrange
         self._low, self._high = ctrlrange[:, 0].copy(), ctrlrange[:, 1].copy()
@@ -75,10 +213,12 @@ class MujocoVecEnv:
         self.action_high = torch.tensor(self._high, dtype=torch.float32, device=self.device)
         self.ep_return = np.zeros(num_envs)
         self.ep_length = np.zeros(num_envs, dtype=np.int64)
-        for i, d in enumerate(self.datas):  # valid state for the sizes below; reset() draws the first episodes
-            mujoco.mj_forward(self.model, d)
-            self._gather(i)
+        self.batch.reset()  # a valid state for the sizes below; reset() draws the first episodes
+        self.batch.forward()
         self.obs_dim, self.critic_obs_dim = (o.shape[1] for o in self._observe())
+
+    def load_model(self):
+        return mujoco.MjModel.from_xml_path(self.xml)
 
     # ------------------------------------------------------------------ task interface
     def observation(self):
@@ -105,57 +245,22 @@ class MujocoVecEnv:
         return {}
 
     # ------------------------------------------------------------------ physics
-    def _build_rows(self):
-        # Per env: model, data, (ctrl destination, source row), (gathered row, mjData view) pairs, so the
-        # threaded loop does a few numpy copies per env around mj_step and nothing else in Python.
-        rows = []
-        for i, (m, d) in enumerate(zip(self.models, self.datas)):
-            views = [(getattr(self, f)[i], getattr(d, f)) for f in self.fields] + [(self.warnings[i], d.warning.number)]
-            rows.append((m, d, d.ctrl, self.ctrl[i], views))
-        self._rows = rows
-        n_chunks = min(self.num_envs, 8 * self.num_threads)
-        self._chunks = [rows[c[0]:c[-1] + 1] for c in np.array_split(np.arange(self.num_envs), n_chunks) if len(c)]
-
-    def _step_chunk(self, chunk, nstep):
-        step, post = mujoco.mj_step, mujoco.mj_rnePostConstraint if self.post_constraint else None
-        for m, d, ctrl_dst, ctrl_src, views in chunk:
-            ctrl_dst[...] = ctrl_src
-            step(m, d, nstep)
-            if post is not None:
-                post(m, d)
-            for dst, src in views:
-                dst[...] = src
-
-    def simulate(self, ctrl, nstep):
-        """Set ctrl [N, nu], advance every env `nstep` physics steps, gather the batched arrays."""
-        self.ctrl[...] = ctrl
-        if self._pool is None:
-            self._step_chunk(self._rows, nstep)
-        else:
-            list(self._pool.map(self._step_chunk, self._chunks, [nstep] * len(self._chunks)))
-
     def physics_step(self, action):
-        self.simulate(action, self.frame_skip)
-
-    def _gather(self, i):
-        for dst, src in self._rows[i][4]:
-            dst[...] = src
+        """Advance every env by one control step; returns the ids of envs MuJoCo raised an error in."""
+        self.ctrl[:] = action
+        failed = self.batch.step(self.frame_skip)
+        if self.post_constraint:
+            self.batch.rne_post_constraint()
+        return np.flatnonzero(self.batch.status) if failed else np.zeros(0, dtype=np.int64)
 
     def _reset_rows(self, rows):
         # Same sequence as Gymnasium's MujocoEnv.reset: mj_resetData, then set_state (mj_forward).
+        self.batch.reset(rows)
         for i in rows:
-            m, d = self.models[i], self.datas[i]
-            mujoco.mj_resetData(m, d)
-            d.qpos[:], d.qvel[:] = self.reset_state(self.rngs[i])
-            mujoco.mj_forward(m, d)
-            self._gather(i)
+            self.qpos[i], self.qvel[i] = self.reset_state(self.rngs[i])
+        self.batch.forward(rows)
         self.ep_return[rows] = 0.0
         self.ep_length[rows] = 0
-
-    def use_per_env_models(self):
-        """Give every env its own MjModel copy, so model parameters can differ per env."""
-        self.models = [copy.deepcopy(self.model) for _ in range(self.num_envs)]
-        self._build_rows()
 
     # ------------------------------------------------------------------ batched API (torch)
     def _t(self, x, dtype=torch.float32):
@@ -164,12 +269,9 @@ class MujocoVecEnv:
 
     def _observe(self):
         self._obs = self.observation()
-        self._critic_obs = self._obs if self._shared_critic else self.critic_observation()
+        shared = type(self).critic_observation is MujocoVecEnv.critic_observation
+        self._critic_obs = self._obs if shared else self.critic_observation()
         return self._obs, self._critic_obs
-
-    @property
-    def _shared_critic(self):
-        return type(self).critic_observation is MujocoVecEnv.critic_observation
 
     def reset(self):
         self._reset_rows(np.arange(self.num_envs))
@@ -179,12 +281,13 @@ class MujocoVecEnv:
         return self._t(self._critic_obs)
 
     def set_state(self, qpos, qvel):
-        qpos = np.asarray(torch.as_tensor(qpos).cpu(), dtype=np.float64).reshape(self.num_envs, self.model.nq)
-        qvel = np.asarray(torch.as_tensor(qvel).cpu(), dtype=np.float64).reshape(self.num_envs, self.model.nv)
-        for i, d in enumerate(self.datas):
-            d.qpos[:], d.qvel[:] = qpos[i], qvel[i]
-            mujoco.mj_forward(self.models[i], d)
-            self._gather(i)
+        self.qpos[:] = np.asarray(torch.as_tensor(qpos).cpu(), dtype=np.float64).reshape(self.qpos.shape)
+        self.qvel[:] = np.asarray(torch.as_tensor(qvel).cpu(), dtype=np.float64).reshape(self.qvel.shape)
+        self.batch.warning[:] = 0
+        self.batch.forward()
+        bad = np.flatnonzero(self.batch.warning[:, UNSTABLE_WARNINGS].any(1))
+        if len(bad):
+            raise ValueError(f"{self.name}: MuJoCo rejected the state of envs {bad[:10].tolist()} as diverged")
         return self._t(self._observe()[0])
 
     def _check_action(self, actions):
@@ -200,12 +303,14 @@ class MujocoVecEnv:
     def step(self, actions):
         action = np.clip(self._check_action(actions), self._low, self._high)
         last_obs, last_critic_obs = self._obs, self._critic_obs
-        before, warnings_before = self.pre_step(), self.warnings[:, UNSTABLE_WARNINGS].sum(1)
+        before = self.pre_step()
+        self.batch.warning[:] = 0
 
-        self.physics_step(action)
+        failed = self.physics_step(action)
 
-        unstable = self.warnings[:, UNSTABLE_WARNINGS].sum(1) > warnings_before
+        unstable = self.batch.warning[:, UNSTABLE_WARNINGS].any(1)
         unstable |= ~(np.isfinite(self.qpos).all(1) & np.isfinite(self.qvel).all(1))
+        unstable[failed] = True
         terms = self.reward_terms(before, action)
         reward = sum(terms.values())
         terminated = self.terminated()
@@ -231,8 +336,7 @@ class MujocoVecEnv:
         return self._t(obs), self._t(reward), self._t(terminated, torch.bool), self._t(truncated, torch.bool), info
 
     def close(self):
-        if self._pool is not None:
-            self._pool.shutdown()
+        self.batch.close()
 
 
 # ---------------------------------------------------------------- Gymnasium v5 tasks
@@ -241,7 +345,7 @@ class Ant(MujocoVecEnv):
 
     xml = os.path.join(GYM_ASSETS, "ant.xml")
     frame_skip = 5
-    fields = ("qpos", "qvel", "xpos", "cfrc_ext")
+    fields = ("xpos", "cfrc_ext")
     post_constraint = True
     forward_reward_weight, ctrl_cost_weight, contact_cost_weight, healthy_reward = 1.0, 0.5, 5e-4, 1.0
     healthy_z_range, contact_force_range, reset_noise_scale = (0.2, 1.0), (-1.0, 1.0), 0.1
@@ -283,7 +387,7 @@ class Humanoid(MujocoVecEnv):
 
     xml = os.path.join(GYM_ASSETS, "humanoid.xml")
     frame_skip = 5
-    fields = ("qpos", "qvel", "xipos", "cinert", "cvel", "qfrc_actuator", "cfrc_ext")
+    fields = ("xipos", "cinert", "cvel", "qfrc_actuator", "cfrc_ext")
     post_constraint = True
     forward_reward_weight, ctrl_cost_weight, contact_cost_weight, healthy_reward = 1.25, 0.1, 5e-7, 5.0
     contact_cost_max, healthy_z_range, reset_noise_scale = 10.0, (1.0, 2.0), 1e-2
@@ -403,9 +507,9 @@ class Walker2d(Hopper):
 class GymnasiumVecEnv:
     """Any registered Gymnasium id behind the same batched torch interface (SyncVectorEnv, same-step reset)."""
 
-    def __init__(self, name, num_envs, seed=0, device="cpu"):
+    def __init__(self, name, num_envs, seed=0, device="cpu", **kwargs):
         self.name, self.num_envs, self.device = name, num_envs, torch.device(device)
-        self.envs = gym.vector.SyncVectorEnv([lambda: gym.make(name) for _ in range(num_envs)],
+        self.envs = gym.vector.SyncVectorEnv([lambda: gym.make(name, **kwargs) for _ in range(num_envs)],
                                              autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         if not isinstance(obs_space, gym.spaces.Box) or not isinstance(act_space, gym.spaces.Box):
@@ -419,7 +523,7 @@ class GymnasiumVecEnv:
         self.seed, self._seeded = seed, False
         self.ep_return = np.zeros(num_envs)
         self.ep_length = np.zeros(num_envs, dtype=np.int64)
-        self._obs = self.reset()
+        self._obs = torch.zeros(num_envs, self.obs_dim, device=self.device)  # reset() draws the first episodes
 
     def _t(self, x, dtype=torch.float32):
         return torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)
@@ -474,15 +578,20 @@ class GymnasiumVecEnv:
         self.envs.close()
 
 
+# Built-in tasks by name; later sections add theirs (TASKS["Go2..."] = ...).
 TASKS = {"Ant": Ant, "Humanoid": Humanoid, "HalfCheetah": HalfCheetah, "Hopper": Hopper, "Walker2d": Walker2d}
 
 
-def make(name, num_envs, seed=0, device="cpu"):
-    """Batched env: a built-in task from TASKS, or any registered Gymnasium id through Gymnasium's vector env."""
+def make(name, num_envs, seed=0, device="cpu", **kwargs):
+    """Batched env: a built-in task from TASKS, or any registered Gymnasium id through Gymnasium's vector env.
+
+    kwargs go to the task class, or to gymnasium.make for a Gymnasium id. "Ant-v5" (not "Ant") is
+    Gymnasium's own implementation, for comparisons.
+    """
     if name in TASKS:
-        return TASKS[name](num_envs, seed=seed, device=device)
+        return TASKS[name](num_envs, seed=seed, device=device, **kwargs)
     if name in gym.registry:
-        return GymnasiumVecEnv(name, num_envs, seed=seed, device=device)
+        return GymnasiumVecEnv(name, num_envs, seed=seed, device=device, **kwargs)
     raise ValueError(f"unknown env {name!r}; valid names: built-in {sorted(TASKS)} "
                      f"or any registered Gymnasium id, e.g. 'InvertedPendulum-v5', 'Pusher-v5'")
 
@@ -508,8 +617,10 @@ def bench(env_name, num_envs, steps, gym_envs, threads, rounds=5):
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     nstate = mujoco.mj_stateSize(model, spec)
     state = np.empty((num_envs, nstate))
-    for i, d in enumerate(env.datas):
-        mujoco.mj_getState(model, d, state[i], spec)
+    scratch = mujoco.MjData(model)
+    for i in range(num_envs):
+        mujoco.mj_setState(model, scratch, env.batch.state[i], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_getState(model, scratch, state[i], spec)
     pool = rollout.Rollout(nthread=threads)
     datas, models = [mujoco.MjData(model) for _ in range(threads)], [model] * num_envs
     out, sens = np.empty((num_envs, fs, nstate)), np.empty((num_envs, fs, model.nsensordata))
@@ -551,7 +662,7 @@ def bench(env_name, num_envs, steps, gym_envs, threads, rounds=5):
     return sps
 
 
-if __name__ == "__main__":
+def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bench", action="store_true", help="run the throughput benchmark")
     p.add_argument("--env", default="Ant", help="built-in task name")
@@ -565,3 +676,10 @@ if __name__ == "__main__":
         bench(args.env, args.num_envs, args.steps, args.gym_envs, args.threads, args.rounds)
     else:
         p.print_help()
+
+
+# ---------------------------------------------------------------- Go2 locomotion
+
+
+if __name__ == "__main__":  # last, so that every section's tasks are registered
+    main()

@@ -10,6 +10,7 @@ policy file and its metadata (observation layout and scales, default pose, PD ga
 rate). It imports nothing from the training code, and it maps joints and actuators by their Menagerie names,
 so any Go2 MJCF with torque (`motor`) actuators works. Physics and PD run at PHYSICS_HZ, the policy at the
 rate it was trained for. The base velocity in the summary is read from the simulator, for evaluation only.
+Not modelled: sensor noise and latency, motor dynamics; the fall check takes the floor to be at z = 0.
 """
 import json
 import math
@@ -281,8 +282,8 @@ def command_schedule(args, control_dt):
     else:
         script = list(DEFAULT_SCRIPT)
     duration = sum(s for _, s in script) if args.duration is None else args.duration
-    if duration <= 0:
-        raise DeployError("--duration must be positive")
+    if not duration > 0 or not np.all(np.isfinite([c for cmd, _ in script for c in cmd])):
+        raise DeployError("--duration must be positive and --cmd finite")
     segments, t = [], 0.0
     for i, (cmd, seconds) in enumerate(script):
         end = duration if i == len(script) - 1 else min(t + seconds, duration)
@@ -381,11 +382,12 @@ def run(args):
     last_action = np.zeros(len(GO2_JOINTS))
     fall, fall_tick = None, None
     log_tick, log_vel = [], []
-    inference_ms, overruns = [], 0
+    inference_ms, tick_ms, overruns = [], [], 0
     t_start = t_period0 = time.perf_counter()
     seg = 0
     try:
         for tick in range(n_ticks):
+            t_tick = time.perf_counter()
             while tick >= segments[seg][2]:
                 seg += 1
             command = np.array(segments[seg][0])
@@ -428,6 +430,7 @@ def run(args):
                 if not viewer.is_running():
                     break
                 viewer.sync()
+            tick_ms.append(1e3 * (time.perf_counter() - t_tick))
             if realtime:
                 deadline = t_period0 + (tick + 1) * control_dt
                 slack = deadline - time.perf_counter()
@@ -453,12 +456,14 @@ def run(args):
     if inference_ms:
         print(f"policy inference: p50 {p50:.3f} ms, p99 {p99:.3f} ms over {len(inference_ms)} calls")
     print(f"simulated {data.time:.2f} s in {time.perf_counter() - t_start:.2f} s wall"
-          + (f"; {overruns} overruns of the {1e3 * control_dt:g} ms control period" if realtime else " (not paced)"))
-    print(json.dumps({"fell": fall is not None, "sim_s": round(float(data.time), 4),
-                      "segments": [{k: r[k] for k in ("cmd", "vel", "abs_err")} for r in rows],
-                      "inference_ms_p50": None if p50 is None else round(float(p50), 4),
-                      "inference_ms_p99": None if p99 is None else round(float(p99), 4), "overruns": overruns}))
-    return fall is None
+          + (f"; {overruns} overruns of the {1e3 * control_dt:g} ms control period" if realtime else " (not paced)")
+          + f"; work per control period p50 {np.median(tick_ms):.2f} ms, max {np.max(tick_ms):.2f} ms")
+    result = {"fell": fall is not None, "sim_s": round(float(data.time), 4),
+              "segments": [{k: r[k] for k in ("cmd", "vel", "abs_err")} for r in rows],
+              "inference_ms_p50": None if p50 is None else round(float(p50), 4),
+              "inference_ms_p99": None if p99 is None else round(float(p99), 4), "overruns": overruns}
+    print(json.dumps(result))
+    return result
 
 
 if __name__ == "__main__":

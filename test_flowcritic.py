@@ -257,6 +257,18 @@ def test_every_critic_runs_end_to_end(critic, tmp_path):
     assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "policy.pt").exists()
 
 
+def test_flowcritic_improves_return_on_hopper(tmp_path):
+    # ~30 s: 50k steps of Hopper with small networks. A random policy falls within ~20-30 reward.
+    p = _run("--env", "Hopper", "--num-envs", "64", "--total-timesteps", "50000", "--actor-hidden", "64", "64",
+             "--critic-hidden", "128", "128", "--threads", "1", "--run-dir", str(tmp_path))
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = p.stdout.strip().splitlines()
+    early = [float(l.split(" return ")[1].split()[0]) for l in lines[:6] if " return " in l]
+    early = np.nanmean(early)
+    final = _json.loads(lines[-1])["episodic_return"]
+    assert final > 2 * early and final > early + 50, (early, final)
+
+
 def test_resume_continues_and_export_matches_actor(tmp_path):
     p = _run("--env", "Hopper", "--total-timesteps", "256", *SMALL, "--run-dir", str(tmp_path))
     assert p.returncode == 0, p.stderr[-2000:]
@@ -376,14 +388,17 @@ def test_envs_bad_input():
 
 def test_envs_unstable_simulation_is_reset_and_counted():
     env = _envs.make("Hopper", 2)
-    env.reset()
-    qvel = torch.zeros(2, env.model.nv)
-    qvel[0, 3] = 1e12  # beyond MuJoCo's mjMAXVAL: it flags the state as diverged
-    last = env.set_state(torch.tensor(np.stack([env.init_qpos] * 2)), qvel)
+    last = env.reset()
+    env.qvel[0, 3] = 1e12  # beyond MuJoCo's mjMAXVAL: the next step finds the simulation diverged
     obs, reward, terminated, truncated, info = env.step(torch.zeros(2, 3))
     assert info["unstable"] == 1 and truncated[0] and not terminated[0] and not truncated[1]
     assert torch.isfinite(obs).all() and torch.isfinite(info["final_obs"]).all() and reward[0] == 0
     torch.testing.assert_close(info["final_obs"][0], last[0])
+    assert env.ep_length.tolist() == [0, 1]
+    qvel = torch.zeros(2, env.model.nv)
+    qvel[1, 0] = float("nan")
+    with pytest.raises(ValueError, match="diverged"):
+        env.set_state(torch.tensor(np.stack([env.init_qpos] * 2)), qvel)
 
 
 def test_envs_gymnasium_fallback():
@@ -413,6 +428,7 @@ def test_envs_bench_runs():
 # ===================================================================== envs.py (Go2)
 
 # ===================================================================== go2_deploy.py
+import functools as _dfunctools
 import json as _dj
 import pathlib as _dpath
 import subprocess as _dsp
@@ -427,30 +443,40 @@ _DROOT = _dpath.Path(__file__).resolve().parent
 _DEPLOY = [_dsys.executable, str(_DROOT / "go2_deploy.py")]
 
 
-def _go2_env_or_none():
+def _go2_task():
     import envs
-    return envs.make("Go2", num_envs=1, seed=0) if "Go2" in getattr(envs, "TASKS", {}) else None
+    return getattr(envs, "TASKS", {}).get("Go2")
 
 
-def _go2_metadata(obs_dim=45):
-    """The Go2 env's export metadata if envs.py has the task, else the contract's fields."""
-    env = _go2_env_or_none()
-    extra = env.export_metadata() if env is not None else {
+@_dfunctools.cache
+def _go2_export_metadata():
+    """The Go2 env's export metadata once envs.py has the task, else the contract's fields."""
+    if _go2_task() is not None:
+        import envs
+        return _dj.dumps(envs.make("Go2", num_envs=1, seed=0).export_metadata())
+    return _dj.dumps({
         "robot": "go2", "joint_names": go2_deploy.GO2_JOINTS,
         "default_joint_pos": [0.1, 0.8, -1.5, -0.1, 0.8, -1.5, 0.1, 1.0, -1.5, -0.1, 1.0, -1.5],
         "kp": 20.0, "kd": 0.5, "torque_limits": [23.7, 23.7, 35.55] * 4, "action_scale": 0.25,
         "action_clip": 100.0, "control_dt": 0.02, "sim_dt": 0.005,
         "obs_terms": [{"name": n, "dim": d, "scale": s} for n, d, s in [
             ("base_ang_vel", 3, [0.25] * 3), ("projected_gravity", 3, [1.0] * 3), ("command", 3, [2.0, 2.0, 0.25]),
-            ("joint_pos", 12, [1.0] * 12), ("joint_vel", 12, [0.05] * 12), ("last_action", 12, [1.0] * 12)]]}
+            ("joint_pos", 12, [1.0] * 12), ("joint_vel", 12, [0.05] * 12), ("last_action", 12, [1.0] * 12)]]})
+
+
+def _go2_metadata(obs_dim=45):
     return {"format": "flowcritic-policy/1", "env": "Go2", "critic": "flow", "obs_dim": obs_dim, "act_dim": 12,
-            "action_low": [-100.0] * 12, "action_high": [100.0] * 12, "global_step": 0, **extra}
+            "action_low": [-100.0] * 12, "action_high": [100.0] * 12, "global_step": 0,
+            **_dj.loads(_go2_export_metadata())}
 
 
-def _untrained_policy(path, net_obs_dim=45, meta_obs_dim=45):
+def _untrained_policy(path, net_obs_dim=45, meta_obs_dim=45, out_gain=1.0):
+    """An exported policy as flowcritic.py writes it; out_gain scales the last layer (1: near-zero actions)."""
     torch.manual_seed(0)
-    _dfc.export_policy(str(path), _dfc.Actor(net_obs_dim, 12, (64, 64)), _dfc.Normalizer(net_obs_dim),
-                       _go2_metadata(meta_obs_dim))
+    actor = _dfc.Actor(net_obs_dim, 12, (64, 64))
+    with torch.no_grad():
+        actor.mean[-1].weight.mul_(out_gain)
+    _dfc.export_policy(str(path), actor, _dfc.Normalizer(net_obs_dim), _go2_metadata(meta_obs_dim))
     return str(path)
 
 
@@ -474,13 +500,21 @@ def _deploy_obs(model, qpos, qvel, meta, command, last_action):
     return go2_deploy.observation(meta, gyro, quat, command, q, qdot, last_action)
 
 
-def test_deploy_observation_equals_training_env_observation():
-    env = _go2_env_or_none()
-    if env is None:
+def _go2_env_without_noise(monkeypatch, randomize=True):
+    task = _go2_task()
+    if task is None:
         pytest.skip("envs.py has no Go2 task yet")
-    meta = env.export_metadata()
+    monkeypatch.setattr(task, "noise", False)
+    monkeypatch.setattr(task, "randomize", randomize)
+    import envs
+    return envs.make("Go2", num_envs=1, seed=0)
+
+
+def test_deploy_observation_equals_training_env_observation(monkeypatch):
+    env = _go2_env_without_noise(monkeypatch)
+    meta = {**_go2_metadata(), **env.export_metadata()}
+    go2_deploy.check_metadata(meta)
     rng = np.random.default_rng(0)
-    env.noise = False
     env.reset()
     for _ in range(5):
         qpos, qvel = _random_go2_state(env.model, rng)
@@ -492,11 +526,38 @@ def test_deploy_observation_equals_training_env_observation():
         np.testing.assert_allclose(obs_deploy, obs_env, atol=1e-5)
 
 
+def test_deploy_loop_at_training_rate_reproduces_env_rollout(monkeypatch, tmp_path):
+    """Same policy, start state and command: go2_deploy at the training physics rate (its own sensors,
+    observation and PD) follows the training env's rollout (PD inside MuJoCo's actuators)."""
+    env = _go2_env_without_noise(monkeypatch, randomize=False)
+    policy_path = _untrained_policy(tmp_path / "policy.pt", out_gain=10.0)  # actions of ~0.1-1: it moves
+    meta = _go2_metadata()
+    ticks, cmd = 100, (0.5, 0.0, 0.0)
+    result = go2_deploy.run(go2_deploy.Args(policy=policy_path, xml=env.xml, cmd=cmd, duration=ticks * 0.02,
+                                            physics_hz=round(1 / env.model.opt.timestep)))
+    assert not result["fell"]
+    model = _dmj.MjModel.from_xml_path(env.xml)
+    data = _dmj.MjData(model)
+    go2_deploy.Go2(model, meta["torque_limits"]).stand(model, data, np.array(meta["default_joint_pos"]))
+    env.reset()
+    env.commands[:], env.last_action[:] = cmd, 0.0
+    obs, policy, vel = env.set_state(data.qpos[None].copy(), data.qvel[None].copy()), torch.jit.load(policy_path), []
+    truth = go2_deploy.Go2(env.model, meta["torque_limits"])
+    for _ in range(ticks - 1):
+        with torch.no_grad():
+            obs, _, terminated, truncated, _ = env.step(policy(obs))
+        assert not (terminated | truncated).any()
+        vel.append(truth.base_velocity(env.datas[0]))
+    skip = round(go2_deploy.TRANSIENT_S / 0.02)
+    np.testing.assert_allclose(result["segments"][0]["vel"], np.mean(vel[skip - 1:], 0), atol=2e-3)
+    assert abs(result["segments"][0]["vel"][0]) > 0.01  # the check is not vacuous
+
+
 def test_deploy_maps_actuators_and_imu_by_name_not_index(tmp_path):
     """Reversed actuator order and no IMU sensors (free-joint fallback): same torques, same observation."""
     src = (_DROOT / "assets/go2/go2.xml").read_text()
     lines = src.splitlines(keepends=True)
-    motors = [i for i, l in enumerate(lines) if l.lstrip().startswith("<motor name=")]
+    motors = [i for i, line in enumerate(lines) if line.lstrip().startswith("<motor name=")]
     for i, j in zip(motors, reversed(motors)):
         lines[i] = src.splitlines(keepends=True)[j]
     text = "".join(lines)
@@ -562,3 +623,39 @@ def test_deploy_refuses_bad_mjcf(tmp_path):
 
 
 # ===================================================================== toy.py
+def test_toy_quick_writes_figure_and_json(tmp_path):
+    import json
+    import math
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.abspath(__file__))
+    proc = subprocess.run([sys.executable, os.path.join(root, "toy.py"), "--quick", "--out", str(tmp_path)],
+                          cwd=root, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "toy.png").stat().st_size > 10_000
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert set(result) == {"err_point", "err_flow", "cov"}
+    for stats in result.values():
+        assert set(stats) == {"noisy", "quiet", "ood"}
+        assert all(math.isfinite(v) and v >= 0 for v in stats.values())
+
+
+def test_toy_reward_distribution():
+    import math
+
+    import toy
+
+    torch.manual_seed(0)
+    s = torch.tensor([[0.3, -0.2], [1.5, 1.5], [2.5, -2.9]])
+    r = toy.sample_reward(s, 200_000)
+    v = toy.v_star(s)
+    assert torch.allclose(r.mean(1), v, atol=0.05)
+    std = r.std(1)
+    assert abs(std[0] - math.sqrt(0.8 * 0.05**2 + 0.2 * 10.0**2)) < 0.05
+    assert torch.allclose(std[1:], torch.full((2,), 0.01), atol=1e-3)
+    assert abs(toy.v_star(torch.tensor([[0.8, 0.8]]))[0] - 1.5) < 1e-2
+    m = toy.regions(s)
+    assert m["noisy"].tolist() == [True, False, False] and m["quiet"].tolist() == [False, True, False]
+    assert m["ood"].tolist() == [False, False, True]

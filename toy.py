@@ -5,14 +5,14 @@ States s ~ U([-3, 3]^2), one step, return = reward; rewards inside |s| <= 1 carr
 from [-2, 2]^2: an MSE regression, and a velocity field trained with flow matching whose value is
 the truncated mean of n ODE samples, with the CoV from the same samples.
 
-    python toy.py                      # 3 seeds, writes toy.png, prints the table, last line JSON
+    python toy.py --out assets         # 3 seeds (~1.5-2 min on 2 cores): toy.png, table, last line JSON
     python toy.py --quick --out /tmp   # seconds; what the test runs
 
 Single step, so the flow target z_hat is the sampled reward itself: nothing is bootstrapped and
 the old-network velocity clipping (Eq. 20) has nothing to stabilise; the loss is plain CFM.
+Rewards are used raw (no scaling), and there is no policy: this checks the critic only.
 """
 import json
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -22,7 +22,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from flowcritic import VelocityField, coefficient_of_variation, flow_matching_loss, flow_path, mlp, sample_returns, truncated_mean
+from flowcritic import (VelocityField, coefficient_of_variation, flow_matching_loss, flow_path, mlp,
+                        sample_returns, truncated_mean)
 
 
 @dataclass
@@ -52,14 +53,14 @@ class Args:
     out: str = "."
     """folder for toy.png"""
     quick: bool = False
-    """tiny run for the test: 2 seeds, 150 steps, 31x31 grid"""
+    """tiny run for the test: 2 seeds, 4096 pairs, 150 steps, 31x31 grid"""
     threads: int = 1
     """torch CPU threads (one is fastest for these small matmuls on a shared CPU)"""
     seed_offset: int = 0
     """seeds are seed_offset + 1 .. seed_offset + seeds"""
 
 
-# ----------------------------------------------------------------------------- the environment (Eq. 28-29)
+# ----------------------------------------------------------------------------- the environment (Sec. V-A)
 MU1, MU2, ELL = (0.8, 0.8), (-0.8, -0.8), 0.5
 EPS_MIX, SIGMA1, SIGMA2, SIGMA3 = 0.2, 0.05, 10.0, 0.01
 EXTRA_N, EXTRA_M = 30, 3  # the paper's best ablation pair (Fig. 6c)
@@ -99,7 +100,7 @@ def train(args, seed):
     field = VelocityField(2, args.hidden)
     opt_point = torch.optim.Adam(point.parameters(), lr=args.learning_rate)
     opt_field = torch.optim.Adam(field.parameters(), lr=args.learning_rate)
-    for step in range(args.steps):
+    for _ in range(args.steps):
         mb = torch.randint(0, args.n_data, (args.batch_size,))
         mb_s, mb_r = s[mb], r[mb]
 
@@ -141,7 +142,7 @@ def evaluate(args, point, field, grid):
 
 # ----------------------------------------------------------------------------- report
 
-def plot(path, args, xs, err_point, err_flow, cov):
+def plot(path, args, xs, err_point, err_flow, cov, std):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,14 +151,17 @@ def plot(path, args, xs, err_point, err_flow, cov):
 
     g = len(xs)
     extent = (xs[0], xs[-1], xs[0], xs[-1])
-    vmax = float(max(err_point.max(), err_flow.max()))
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    # one colour scale for (a) and (b); the few flow outliers above the 99th percentile saturate
+    vmax = float(np.percentile(np.concatenate([err_point, err_flow]), 99))
+    fig, axes = plt.subplots(1, 4, figsize=(20, 4.6))
     panels = (
         (err_point, "(a) |V_point - V*| (MSE regression)", dict(vmin=0, vmax=vmax, cmap="viridis")),
         (err_flow, f"(b) |V_flow - V*| (truncated mean, n={args.n_samples}, m={args.trunc_m})",
          dict(vmin=0, vmax=vmax, cmap="viridis")),
         (cov, f"(c) CoV of FlowCritic (n={args.n_samples}), log scale",
-         dict(norm=LogNorm(vmin=max(float(cov.min()), 1e-3), vmax=float(cov.max())), cmap="magma")),
+         dict(norm=LogNorm(*np.percentile(cov, [1, 99])), cmap="magma")),
+        (std, "(d) std of the same samples (CoV numerator), log scale",
+         dict(norm=LogNorm(*np.percentile(std, [1, 99])), cmap="magma")),
     )
     theta = np.linspace(0, 2 * np.pi, 200)
     for ax, (img, title, kw) in zip(axes, panels):
@@ -167,7 +171,7 @@ def plot(path, args, xs, err_point, err_flow, cov):
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("x")
         ax.set_ylabel("y")
-        fig.colorbar(im, ax=ax, fraction=0.046)
+        fig.colorbar(im, ax=ax, fraction=0.046, extend="max" if "vmax" in kw else "both")
     axes[0].legend(loc="lower right", fontsize=7, facecolor="gray", framealpha=0.6)
     fig.suptitle(f"Single-step environment, mean over {args.seeds} seeds, MLP {list(args.hidden)} ReLU, "
                  f"{args.steps} Adam steps x {args.batch_size}", fontsize=11)
@@ -190,8 +194,11 @@ def main(args: Optional[Args] = None):
     masks = regions(grid)
     truth = v_star(grid)
 
-    stats, maps = {}, {"err_point": 0.0, "err_flow": 0.0, "cov": 0.0}
+    stats, maps = {}, {"err_point": 0.0, "err_flow": 0.0, "cov": 0.0, "std": 0.0}
     main_flow = f"flow n={args.n_samples} m={args.trunc_m}"
+    print(f"MLP {list(args.hidden)} ReLU for both critics, {args.n_data} pairs from [-2, 2]^2, {args.steps} Adam "
+          f"steps x {args.batch_size} (lr {args.learning_rate}, grad clip {args.max_grad_norm}), "
+          f"{args.ode_steps} Euler steps, {torch.get_num_threads()} thread(s)", flush=True)
     for seed in range(args.seed_offset + 1, args.seed_offset + args.seeds + 1):
         t0 = time.time()
         point, field = train(args, seed)
@@ -209,6 +216,7 @@ def main(args: Optional[Args] = None):
         maps["err_point"] = maps["err_point"] + (est["point"] - truth).abs().numpy() / args.seeds
         maps["err_flow"] = maps["err_flow"] + (est[main_flow] - truth).abs().numpy() / args.seeds
         maps["cov"] = maps["cov"] + est[f"flow cov n={args.n_samples}"].numpy() / args.seeds
+        maps["std"] = maps["std"] + est[f"flow std n={args.n_samples}"].numpy() / args.seeds
         print(f"seed {seed}: {time.time() - t0:.1f} s", flush=True)
 
     names = list(masks)
@@ -222,7 +230,7 @@ def main(args: Optional[Args] = None):
 
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "toy.png")
-    plot(path, args, xs, maps["err_point"], maps["err_flow"], maps["cov"])
+    plot(path, args, xs, maps["err_point"], maps["err_flow"], maps["cov"], maps["std"])
     print(f"\nfigure: {path}; total {time.time() - start:.1f} s")
 
     def summary(row):

@@ -1,9 +1,11 @@
 <mujoco model="go2 scene">
   <!-- Flat ground for the Go2 at the training physics rate (200 Hz); ground friction 1.0 as in
-       unitree_rl_gym. A contact's friction is the larger of the two geoms' values. -->
+       unitree_rl_gym (a contact takes the larger of its two geoms' frictions). impratio 10 stops the
+       slow soft-contact creep of standing feet (Menagerie uses 100 with elliptic cones, which halves
+       the batched step rate here). -->
   <include file="go2.xml"/>
 
-  <option timestep="0.005"/>
+  <option timestep="0.005" impratio="10"/>
 
   <statistic center="0 0 0.1" extent="0.8"/>
 
@@ -13,9 +15,9 @@
   </visual>
 
   <asset>
-    <texture type="skybox" builtin="gradient" rgb1="0.3 0.5 0.7" rgb2="0 0 0" width="512" height="3072"/>
+    <texture type="skybox" builtin="gradient" rgb1="0.3 0.5 0.7" rgb2="0 0 0" width="32" height="192"/>
     <texture type="2d" name="groundplane" builtin="checker" mark="edge" rgb1="0.2 0.3 0.4"
-             rgb2="0.1 0.2 0.3" markrgb="0.8 0.8 0.8" width="300" height="300"/>
+             rgb2="0.1 0.2 0.3" markrgb="0.8 0.8 0.8" width="100" height="100"/>
     <material name="groundplane" texture="groundplane" texuniform="true" texrepeat="5 5" reflectance="0.2"/>
   </asset>
 

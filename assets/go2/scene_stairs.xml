@@ -4,7 +4,7 @@
        0.02 m (l = 0) to 0.15 m (l = 9), tread 0.3 m. -->
   <include file="go2.xml"/>
 
-  <option timestep="0.005"/>
+  <option timestep="0.005" impratio="10"/>
 
   <visual>
     <headlight diffuse="0.6 0.6 0.6" ambient="0.3 0.3 0.3" specular="0 0 0"/>
@@ -13,7 +13,7 @@
 
   <asset>
     <texture type="2d" name="groundplane" builtin="checker" mark="edge" rgb1="0.2 0.3 0.4"
-             rgb2="0.1 0.2 0.3" markrgb="0.8 0.8 0.8" width="300" height="300"/>
+             rgb2="0.1 0.2 0.3" markrgb="0.8 0.8 0.8" width="100" height="100"/>
     <material name="groundplane" texture="groundplane" texuniform="true" texrepeat="5 5" reflectance="0.2"/>
     <material name="stairs" rgba="0.55 0.5 0.45 1"/>
   </asset>
