@@ -61,7 +61,8 @@ class Batch:
     few calls used here are bound directly. Results are bit-identical to mj_step on one MjData per env.
     `bind(name)` gives state fields (qpos, qvel, ctrl, ...) as writable (N, ...) views of the state
     rows and derived fields (xpos, sensordata, ...) as read-only views, refreshed after every call;
-    `expand(name)` gives per-env model parameters (domain randomisation), writable.
+    `expand(name)` gives per-env model parameters (domain randomisation), writable. The batch steps
+    its own copy of the model: later edits of the MjModel passed in do not reach it.
     """
 
     lib = None
@@ -133,7 +134,8 @@ class Batch:
     def _check(self, nfail):
         if nfail:
             bad = np.flatnonzero(self.status)
-            raise RuntimeError(f"MuJoCo failed in envs {bad[:10].tolist()}: {self.lib.mjb_error(self._b, int(bad[0])).decode()}")
+            message = self.lib.mjb_error(self._b, int(bad[0])).decode()
+            raise RuntimeError(f"MuJoCo failed in envs {bad[:10].tolist()}: {message}")
 
     def step(self, nstep, ids=None):
         """nstep mj_step calls per env; returns the number of envs MuJoCo raised an error in (see status)."""
@@ -178,11 +180,14 @@ class MujocoVecEnv:
     `self.cfrc_ext` [N, nbody, 6], ...), and computes observation, reward terms and termination on
     them, vectorised over the batch.
 
-    A task subclass sets `xml`, `frame_skip`, `fields` and defines `observation`, `reward_terms`,
-    `terminated` and `reset_state`; it may override `pre_step` (quantities needed from before the
-    physics step), `physics_step` (e.g. a PD loop at the physics rate: set self.ctrl, then
-    self.batch.step(1), repeated), `critic_observation` and `export_metadata`. Per-env model
-    parameters (friction, masses) are `self.batch.expand("geom_friction")` and the like.
+    A task subclass sets `xml` (or overrides `load_model`), `frame_skip`, `fields` and defines
+    `observation`, `reward_terms`, `terminated` and `reset_state`; it may override `pre_step`
+    (quantities needed from before the physics step), `physics_step` (e.g. a PD loop at the physics
+    rate: set self.ctrl from self.qpos/self.qvel, then self.batch.step(1), repeated), `_reset_rows`,
+    `critic_observation` (privileged critic input) and `export_metadata`. Per-env model parameters
+    (domain randomisation) are `self.batch.expand("geom_friction")` and the like. Rows that go
+    unstable (MuJoCo's divergence warnings, non-finite values) end as truncated with their last valid
+    observation as final_obs and zero reward, start a new episode, and are counted in info["unstable"].
     """
 
     xml: str = ""
@@ -254,6 +259,7 @@ class MujocoVecEnv:
         return np.flatnonzero(self.batch.status) if failed else np.zeros(0, dtype=np.int64)
 
     def _reset_rows(self, rows):
+        """Start new episodes in envs `rows` (sorted ids); a task may extend it (e.g. resample commands)."""
         # Same sequence as Gymnasium's MujocoEnv.reset: mj_resetData, then set_state (mj_forward).
         self.batch.reset(rows)
         for i in rows:
@@ -281,6 +287,7 @@ class MujocoVecEnv:
         return self._t(self._critic_obs)
 
     def set_state(self, qpos, qvel):
+        """Like Gymnasium's MujocoEnv.set_state for every env (qpos [N, nq], qvel [N, nv], then mj_forward)."""
         self.qpos[:] = np.asarray(torch.as_tensor(qpos).cpu(), dtype=np.float64).reshape(self.qpos.shape)
         self.qvel[:] = np.asarray(torch.as_tensor(qvel).cpu(), dtype=np.float64).reshape(self.qvel.shape)
         self.batch.warning[:] = 0
@@ -315,6 +322,7 @@ class MujocoVecEnv:
         reward = sum(terms.values())
         terminated = self.terminated()
         obs, critic_obs = self._observe()
+        unstable |= ~(np.isfinite(obs).all(1) & np.isfinite(critic_obs).all(1) & np.isfinite(reward))
         if unstable.any():
             # The last valid observation stands in for the diverged one; the episode ends as truncated.
             reward = np.where(unstable, 0.0, reward)
@@ -555,6 +563,8 @@ class GymnasiumVecEnv:
         if not np.isfinite(a).all():
             raise ValueError(f"{self.name}: non-finite actions")
         a = np.clip(a.astype(np.float64), self._low, self._high).astype(self.envs.single_action_space.dtype)
+        if not self._seeded:  # Gymnasium refuses to step before a reset; the built-in tasks start at qpos0
+            self.reset()
         obs, reward, terminated, truncated, infos = self.envs.step(a)
         final_obs = np.array(obs, dtype=np.float64).reshape(self.num_envs, -1)
         if "final_obs" in infos:
@@ -600,12 +610,17 @@ def make(name, num_envs, seed=0, device="cpu", **kwargs):
 def bench(env_name, num_envs, steps, gym_envs, threads, rounds=5):
     """Steps/s of this module vs bare mujoco.rollout (the C limit) vs Gymnasium's SyncVectorEnv.
 
-    The three run in interleaved rounds of steps // rounds batched steps, so load from other processes
-    hits all of them alike; each figure is the total env steps over the total time of its rounds.
+    Same model, envs, random actions and frame skip for this module and the rollout limit (which
+    skips everything but physics: no observation, reward, reset or mj_rnePostConstraint). The three
+    run in interleaved rounds, so load from other processes hits them alike; each figure is its total
+    env steps over its total time. Also printed: steps per CPU-second, which load affects less.
     """
     from mujoco import rollout
 
+    cls = TASKS[env_name]
+    default_threads, cls.num_threads = cls.num_threads, threads
     env = make(env_name, num_envs)
+    cls.num_threads = default_threads
     env.reset()
     lo, hi = env.action_low, env.action_high
 
@@ -615,15 +630,14 @@ def bench(env_name, num_envs, steps, gym_envs, threads, rounds=5):
 
     model, fs = env.model, env.frame_skip
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    nstate = mujoco.mj_stateSize(model, spec)
-    state = np.empty((num_envs, nstate))
+    state = np.empty((num_envs, mujoco.mj_stateSize(model, spec)))
     scratch = mujoco.MjData(model)
     for i in range(num_envs):
         mujoco.mj_setState(model, scratch, env.batch.state[i], mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_getState(model, scratch, state[i], spec)
     pool = rollout.Rollout(nthread=threads)
     datas, models = [mujoco.MjData(model) for _ in range(threads)], [model] * num_envs
-    out, sens = np.empty((num_envs, fs, nstate)), np.empty((num_envs, fs, model.nsensordata))
+    out, sens = np.empty((num_envs, fs, state.shape[1])), np.empty((num_envs, fs, model.nsensordata))
     rng, (ctrl_lo, ctrl_hi) = np.random.default_rng(0), model.actuator_ctrlrange.T
 
     def run_rollout(n):
@@ -633,32 +647,42 @@ def bench(env_name, num_envs, steps, gym_envs, threads, rounds=5):
                          initial_warmstart=None, chunk_size=max(1, num_envs // (threads * 10)))
             state[:] = out[:, -1]
 
-    genv = gym.make_vec(f"{env_name}-v5", num_envs=gym_envs, vectorization_mode="sync")
-    genv.reset(seed=0)
-    gym_steps = max(1, steps * num_envs // (4 * gym_envs))  # roughly a quarter of the others' time
+    runs = [("envs.py (this module)", num_envs, run_envs, steps),
+            (f"bare mujoco.rollout, {threads} threads (limit)", num_envs, run_rollout, steps)]
+    genv = None
+    if f"{env_name}-v5" in gym.registry:
+        genv = gym.make_vec(f"{env_name}-v5", num_envs=gym_envs, vectorization_mode="sync")
+        genv.reset(seed=0)
 
-    def run_gym(n):
-        for _ in range(n):
-            genv.step(genv.action_space.sample())
+        def run_gym(n):
+            for _ in range(n):
+                genv.step(genv.action_space.sample())
 
-    runs = [("envs.py (this module)", num_envs, run_envs, steps), (f"bare mujoco.rollout, {threads} threads", num_envs,
-            run_rollout, steps), ("gymnasium SyncVectorEnv", gym_envs, run_gym, gym_steps)]
-    elapsed = [0.0] * len(runs)
+        # about a quarter of the others' env steps, so that it takes a similar time
+        runs.append(("gymnasium SyncVectorEnv", gym_envs, run_gym, max(rounds, steps * num_envs // (4 * gym_envs))))
+
+    wall, cpu = [0.0] * len(runs), [0.0] * len(runs)
     for _, _, fn, n in runs:
         fn(max(1, n // (2 * rounds)))  # warm-up
     for _ in range(rounds):
         for k, (_, _, fn, n) in enumerate(runs):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn(n // rounds)
-            elapsed[k] += time.perf_counter() - t0
-    sps = [n_envs * (n // rounds) * rounds / t for (_, n_envs, _, n), t in zip(runs, elapsed)]
-    env.close(), pool.close(), genv.close()
+            wall[k] += time.perf_counter() - t0
+            cpu[k] += time.process_time() - c0
+    sps = [n_envs * (n // rounds) * rounds / t for (_, n_envs, _, n), t in zip(runs, wall)]
+    cps = [n_envs * (n // rounds) * rounds / t for (_, n_envs, _, n), t in zip(runs, cpu)]
+    env.close(), pool.close()
+    if genv is not None:
+        genv.close()
 
-    print(f"\n{env_name}: {num_envs} envs, frame_skip {fs}, {threads} threads, {rounds} interleaved rounds\n")
-    print("| implementation | envs | steps/s | vs rollout limit | vs SyncVectorEnv |")
-    print("|---|---:|---:|---:|---:|")
-    for (label, n_envs, _, _), s in zip(runs, sps):
-        print(f"| {label} | {n_envs} | {s:,.0f} | {s / sps[1]:.2f}x | {s / sps[2]:.2f}x |")
+    print(f"\n{env_name}: {num_envs} envs, frame_skip {fs}, {threads} threads, {rounds} interleaved rounds, "
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs\n")
+    print("| implementation | envs | steps/s | vs rollout limit | vs SyncVectorEnv | steps per CPU-second |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for k, (label, n_envs, _, _) in enumerate(runs):
+        vs_sync = f"{sps[k] / sps[2]:.2f}x" if len(runs) > 2 else "-"
+        print(f"| {label} | {n_envs} | {sps[k]:,.0f} | {sps[k] / sps[1]:.2f}x | {vs_sync} | {cps[k]:,.0f} |")
     return sps
 
 
@@ -679,6 +703,423 @@ def main():
 
 
 # ---------------------------------------------------------------- Go2 locomotion
+# Unitree Go2 velocity tracking after legged_gym / unitree_rl_gym (Go2RoughCfg): 200 Hz physics, 50 Hz
+# policy, PD (kp 20, kd 0.5) at the physics rate, target = default + 0.25 * action, torques clipped to the
+# URDF limits, 20 s episodes. The policy sees only what the robot measures (no base linear velocity);
+# the critic also gets base velocity, foot contacts, friction, added mass and, on stairs, terrain heights.
+GO2_ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "go2")
+GO2_JOINTS = [f"{leg}_{part}_joint" for leg in ("FL", "FR", "RL", "RR") for part in ("hip", "thigh", "calf")]
+GO2_DEFAULT_Q = np.array([0.1, 0.8, -1.5, -0.1, 0.8, -1.5, 0.1, 1.0, -1.5, -0.1, 1.0, -1.5])
+GO2_OBS_SCALES = {"base_ang_vel": [0.25] * 3, "projected_gravity": [1.0] * 3, "command": [2.0, 2.0, 0.25],
+                  "joint_pos": [1.0] * 12, "joint_vel": [0.05] * 12, "last_action": [1.0] * 12}
+# legged_gym noise_scales (uniform, in raw units; multiplied by the obs scale like legged_gym does).
+GO2_OBS_NOISE = {"base_ang_vel": 0.2, "projected_gravity": 0.05, "command": 0.0, "joint_pos": 0.01,
+                 "joint_vel": 1.5, "last_action": 0.0}
+GO2_OBS_NOISE_VEC = np.concatenate([GO2_OBS_NOISE[k] * np.array(s) for k, s in GO2_OBS_SCALES.items()])
+
+
+def quat_rotate_inverse(q, v):
+    """Rotate world vectors v [N, 3] into the frames of unit quaternions q [N, 4] (w, x, y, z)."""
+    w, u = q[:, :1], q[:, 1:]
+    return v * (2 * w**2 - 1) - 2 * w * np.cross(u, v) + 2 * u * np.sum(u * v, 1, keepdims=True)
+
+
+# Reward terms (legged_gym names and definitions; orientation and stand_still from mujoco_playground Go1).
+def reward_tracking_lin_vel(cmd, lin_vel, sigma=0.25):
+    return np.exp(-np.sum((cmd[:, :2] - lin_vel[:, :2]) ** 2, 1) / sigma)
+
+
+def reward_tracking_ang_vel(cmd, ang_vel, sigma=0.25):
+    return np.exp(-((cmd[:, 2] - ang_vel[:, 2]) ** 2) / sigma)
+
+
+def reward_lin_vel_z(lin_vel):
+    return lin_vel[:, 2] ** 2
+
+
+def reward_ang_vel_xy(ang_vel):
+    return np.sum(ang_vel[:, :2] ** 2, 1)
+
+
+def reward_orientation(gravity):
+    return np.sum(gravity[:, :2] ** 2, 1)
+
+
+def reward_torques(tau):
+    return np.sum(tau**2, 1)
+
+
+def reward_dof_acc(qd, qd_prev, dt):
+    return np.sum(((qd_prev - qd) / dt) ** 2, 1)
+
+
+def reward_action_rate(action, action_prev):
+    return np.sum((action - action_prev) ** 2, 1)
+
+
+def reward_feet_air_time(air_time, first_contact, cmd, target=0.5):
+    moving = np.linalg.norm(cmd[:, :2], axis=1) > 0.1
+    return np.sum((air_time - target) * first_contact, 1) * moving
+
+
+def reward_collision(leg_contacts):
+    return np.sum(leg_contacts, 1)
+
+
+def reward_dof_pos_limits(q, soft_low, soft_high):
+    return np.sum(np.clip(soft_low - q, 0, None) + np.clip(q - soft_high, 0, None), 1)
+
+
+def reward_stand_still(q, default_q, cmd):
+    return np.sum(np.abs(q - default_q), 1) * (np.linalg.norm(cmd, axis=1) < 0.01)
+
+
+class Go2(MujocoVecEnv):
+    """Go2 velocity tracking on flat ground. Any class attribute below is also a keyword option, e.g.
+    envs.make("Go2", n, noise=False, randomize=False) for deterministic tests and deploy parity:
+    noise switches the observation noise, randomize the per-episode friction, added base mass, motor
+    strength and the pushes. Critic observation: the noise-free policy observation, then base linear
+    velocity (body frame, x2), foot contacts (4), friction, added base mass (kg), motor strength."""
+
+    xml = os.path.join(GO2_ASSETS, "scene.xml")
+    frame_skip = 4  # 4 x 0.005 s physics steps per 0.02 s policy step
+    fields = ("sensordata",)
+    kp, kd, action_scale, action_clip = 20.0, 0.5, 0.25, 100.0
+    noise, randomize = True, True
+    reward_scales = {  # legged_gym convention: each term is scale * term * dt, the sum clipped at 0
+        "tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5, "lin_vel_z": -2.0, "ang_vel_xy": -0.05,
+        "orientation": -5.0, "torques": -2e-4, "dof_acc": -2.5e-7, "action_rate": -0.01,
+        "feet_air_time": 1.0, "collision": -1.0, "dof_pos_limits": -10.0, "stand_still": -0.5,
+    }
+    command_range = np.array([1.0, 0.6, 1.0])  # |vx|, |vy| m/s, |yaw rate| rad/s
+    command_resample_steps = 250  # every 5 s
+    zero_command_prob = 0.1  # whole command zero: learn to stand
+    spawn_height = 0.42
+    max_roll, max_pitch = 0.8, 1.0
+    friction_range, added_mass_range, motor_strength_range = (0.5, 1.25), (-1.0, 1.0), (0.9, 1.1)
+    push_interval_steps, push_velocity = 750, 1.0
+
+    def __init__(self, num_envs, seed=0, device="cpu", **options):
+        for k, v in options.items():
+            if not hasattr(type(self), k):
+                raise TypeError(f"{type(self).__name__}: unknown option {k!r}")
+            setattr(self, k, v)
+        self.rng = np.random.default_rng(seed)
+        n = num_envs
+        self.commands, self.origin = np.zeros((n, 3)), np.zeros((n, 3))
+        self.last_action, self.tau = np.zeros((n, 12)), np.zeros((n, 12))
+        self.air_time, self.last_contact = np.zeros((n, 4)), np.zeros((n, 4), dtype=bool)
+        self.first_contact = np.zeros((n, 4), dtype=bool)
+        self.friction, self.added_mass, self.motor_strength = np.ones(n), np.zeros(n), np.ones(n)
+        super().__init__(num_envs, seed=seed, device=device)
+
+        m = self.model
+        self.torque_limits = m.actuator_ctrlrange[:, 1].copy()
+        self._low, self._high = np.full(12, -self.action_clip), np.full(12, self.action_clip)
+        self.action_low, self.action_high = self._t(self._low), self._t(self._high)
+        lo, hi = m.jnt_range[1:, 0], m.jnt_range[1:, 1]
+        mid, half = (lo + hi) / 2, (hi - lo) / 2
+        self.soft_low, self.soft_high = mid - 0.9 * half, mid + 0.9 * half
+        if self.randomize:  # per-env copies of these model fields
+            self.geom_friction, self.body_mass = self.batch.expand("geom_friction"), self.batch.expand("body_mass")
+
+    # ------------------------------------------------------------------ state views
+    def sensor(self, name):
+        adr, dim = self.model.sensor(name).adr[0], self.model.sensor(name).dim[0]
+        return self.sensordata[:, adr:adr + dim]
+
+    @property
+    def base_quat(self):
+        return self.qpos[:, 3:7]
+
+    @property
+    def base_lin_vel(self):  # body frame
+        return quat_rotate_inverse(self.base_quat, self.qvel[:, 0:3])
+
+    @property
+    def base_ang_vel(self):  # imu gyro, body frame
+        return self.sensor("imu_gyro")
+
+    @property
+    def projected_gravity(self):
+        g = np.zeros((self.num_envs, 3))
+        g[:, 2] = -1.0
+        return quat_rotate_inverse(self.sensor("imu_quat"), g)
+
+    @property
+    def joint_pos(self):
+        return self.qpos[:, 7:]
+
+    @property
+    def joint_vel(self):
+        return self.qvel[:, 6:]
+
+    def contacts(self, names):
+        return np.concatenate([self.sensor(f"{n}_contact") for n in names], 1) > 0
+
+    @property
+    def foot_contacts(self):
+        return self.contacts(["FL_foot", "FR_foot", "RL_foot", "RR_foot"])
+
+    # ------------------------------------------------------------------ observations
+    def obs_terms(self):
+        return {"base_ang_vel": self.base_ang_vel, "projected_gravity": self.projected_gravity,
+                "command": self.commands, "joint_pos": self.joint_pos - GO2_DEFAULT_Q,
+                "joint_vel": self.joint_vel, "last_action": self.last_action}
+
+    def clean_observation(self):
+        return np.concatenate([v * np.array(GO2_OBS_SCALES[k]) for k, v in self.obs_terms().items()], 1)
+
+    def observation(self):
+        obs = self.clean_observation()
+        if self.noise:
+            obs = obs + self.rng.uniform(-1, 1, obs.shape) * GO2_OBS_NOISE_VEC
+        return obs
+
+    def privileged(self):
+        return [self.base_lin_vel * 2.0, self.foot_contacts.astype(float), self.friction[:, None],
+                self.added_mass[:, None], self.motor_strength[:, None]]
+
+    def critic_observation(self):
+        return np.concatenate([self.clean_observation()] + self.privileged(), 1)
+
+    # ------------------------------------------------------------------ physics
+    def pre_step(self):
+        return {"qd": self.joint_vel.copy(), "action": self.last_action.copy()}
+
+    def physics_step(self, action):
+        # legged_gym's PD at the physics rate; self.tau keeps the last substep's torques, as legged_gym does.
+        self.last_action = action
+        target, strength = GO2_DEFAULT_Q + self.action_scale * action, self.motor_strength[:, None]
+        failed = np.zeros(self.num_envs, dtype=bool)
+        for _ in range(self.frame_skip):
+            tau = strength * (self.kp * (target - self.joint_pos) - self.kd * self.joint_vel)
+            self.tau = np.clip(tau, -self.torque_limits, self.torque_limits)
+            self.ctrl[:] = self.tau
+            if self.batch.step(1):
+                failed |= self.batch.status != 0
+        self._post_physics()
+        return np.flatnonzero(failed)
+
+    def _post_physics(self):
+        # legged_gym feet air time: a touchdown is contact now or on the previous step.
+        contact = self.foot_contacts
+        filt = contact | self.last_contact
+        self.last_contact = contact
+        self.first_contact = (self.air_time > 0) & filt
+        self.air_time += self.dt
+        self.air_time_at_touchdown = self.air_time.copy()
+        self.air_time *= ~filt
+
+        t = self.ep_length + 1
+        resample = np.flatnonzero(t % self.command_resample_steps == 0)
+        if len(resample):
+            self.commands[resample] = self._sample_commands(len(resample))
+        if self.randomize:
+            push = np.flatnonzero(t % self.push_interval_steps == 0)
+            vxy = self.rng.uniform(-self.push_velocity, self.push_velocity, (len(push), 2))
+            self.qvel[push, 0:2] = vxy
+
+    def _sample_commands(self, n):
+        cmd = self.rng.uniform(-1, 1, (n, 3)) * self.command_range
+        cmd[np.linalg.norm(cmd[:, :2], axis=1) < 0.2, :2] = 0.0  # legged_gym: tiny xy commands are zero
+        cmd[self.rng.random(n) < self.zero_command_prob] = 0.0
+        return cmd
+
+    # ------------------------------------------------------------------ task
+    def reward_terms(self, before, action):
+        cmd, v, w, q = self.commands, self.base_lin_vel, self.base_ang_vel, self.joint_pos
+        raw = {
+            "tracking_lin_vel": reward_tracking_lin_vel(cmd, v),
+            "tracking_ang_vel": reward_tracking_ang_vel(cmd, w),
+            "lin_vel_z": reward_lin_vel_z(v),
+            "ang_vel_xy": reward_ang_vel_xy(w),
+            "orientation": reward_orientation(self.projected_gravity),
+            "torques": reward_torques(self.tau),
+            "dof_acc": reward_dof_acc(self.joint_vel, before["qd"], self.dt),
+            "action_rate": reward_action_rate(action, before["action"]),
+            "feet_air_time": reward_feet_air_time(self.air_time_at_touchdown, self.first_contact, cmd),
+            "collision": reward_collision(self.contacts([f"{l}_{p}" for p in ("thigh", "calf")
+                                                         for l in ("FL", "FR", "RL", "RR")])),
+            "dof_pos_limits": reward_dof_pos_limits(q, self.soft_low, self.soft_high),
+            "stand_still": reward_stand_still(q, GO2_DEFAULT_Q, cmd),
+        }
+        terms = {k: self.reward_scales[k] * raw[k] * self.dt for k in self.reward_scales}
+        # legged_gym only_positive_rewards, as a term so the base sum stays a plain sum.
+        terms["clip_to_positive"] = np.clip(-sum(terms.values()), 0, None)
+        return terms
+
+    def terminated(self):
+        g = self.projected_gravity
+        pitch, roll = np.arcsin(np.clip(g[:, 0], -1, 1)), np.arctan2(-g[:, 1], -g[:, 2])
+        base_contact = self.contacts(["base"])[:, 0]
+        return base_contact | (np.abs(roll) > self.max_roll) | (np.abs(pitch) > self.max_pitch)
+
+    def spawn_origin(self, rows):
+        return np.zeros((len(rows), 3))
+
+    def _reset_rows(self, rows):
+        # legged_gym reset_idx: batched draws from one generator, written into the batch's state rows.
+        n = len(rows)
+        if self.randomize:
+            self.friction[rows] = self.rng.uniform(*self.friction_range, n)
+            self.added_mass[rows] = self.rng.uniform(*self.added_mass_range, n)
+            self.motor_strength[rows] = self.rng.uniform(*self.motor_strength_range, n)
+            self.geom_friction[rows, :, 0] = self.friction[rows, None]  # every geom: a contact takes the max
+            base = self.model.body("base").id
+            self.body_mass[rows, base] = self.model.body_mass[base] + self.added_mass[rows]
+            self.batch.set_const(rows)
+        self.origin[rows] = self.spawn_origin(rows)
+        yaw = self.rng.uniform(-np.pi, np.pi, n)
+        self.batch.reset(rows)
+        self.qpos[rows, :3] = self.origin[rows] + [0.0, 0.0, self.spawn_height]
+        self.qpos[rows, 3:7] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1)
+        self.qpos[rows, 7:] = GO2_DEFAULT_Q * self.rng.uniform(0.5, 1.5, (n, 12))
+        self.qvel[rows, :6] = self.rng.uniform(-0.5, 0.5, (n, 6))
+        self.batch.forward(rows)
+        self.commands[rows] = self._sample_commands(n)
+        self.last_action[rows] = 0.0
+        self.air_time[rows], self.last_contact[rows] = 0.0, False
+        self.ep_return[rows] = 0.0
+        self.ep_length[rows] = 0
+
+    def export_metadata(self):
+        return {"robot": "go2", "joint_names": GO2_JOINTS, "default_joint_pos": GO2_DEFAULT_Q.tolist(),
+                "kp": self.kp, "kd": self.kd, "torque_limits": self.torque_limits.tolist(),
+                "action_scale": self.action_scale, "action_clip": self.action_clip,
+                "control_dt": self.dt, "sim_dt": float(self.model.opt.timestep),
+                "obs_terms": [{"name": k, "dim": len(s), "scale": list(s)} for k, s in GO2_OBS_SCALES.items()]}
+
+
+STAIRS_LEVELS, STAIRS_TILE, STAIRS_PLATFORM, STAIRS_TREAD, STAIRS_STEPS, STAIRS_WIDTH = 10, 6.0, 1.0, 0.3, 6, 16.0
+STAIRS_RISE = np.linspace(0.02, 0.15, STAIRS_LEVELS)
+
+
+def go2_stairs_xml():
+    """Scene text of assets/go2/scene_stairs.xml: a row of pit stairs (legged_gym's "stairs up"), one
+    tile per curriculum level along x. Tile l is centred at (l * 6 m, 0): a 2 m square platform at floor
+    height, then 6 steps of 0.3 m tread and rise STAIRS_RISE[l] in every direction, the last one a wide
+    rim (to the tile edge in x, 8 m out in y)."""
+    boxes = []
+    for l, rise in enumerate(STAIRS_RISE):
+        cx = l * STAIRS_TILE
+        for k in range(1, STAIRS_STEPS + 1):
+            r_in = STAIRS_PLATFORM + (k - 1) * STAIRS_TREAD
+            last = k == STAIRS_STEPS
+            r_x = STAIRS_TILE / 2 if last else r_in + STAIRS_TREAD
+            r_y = STAIRS_WIDTH / 2 if last else r_in + STAIRS_TREAD
+            h = k * rise / 2
+            for s in (-1, 1):
+                boxes.append((cx + s * (r_in + r_x) / 2, 0.0, h, (r_x - r_in) / 2, r_in, h))
+                boxes.append((cx, s * (r_in + r_y) / 2, h, r_x, (r_y - r_in) / 2, h))
+    geoms = "\n".join(
+        f'    <geom name="stair_{i}" type="box" pos="{x:.4f} {y:.4f} {z:.4f}" size="{a:.4f} {b:.4f} {c:.4f}" '
+        f'material="stairs"/>' for i, (x, y, z, a, b, c) in enumerate(boxes))
+    return f"""<mujoco model="go2 stairs scene">
+  <!-- Generated by envs.go2_stairs_xml() (the Go2Stairs task); edit that function, not this file.
+       {STAIRS_LEVELS} pit-stair tiles along x, tile l centred at (l * {STAIRS_TILE:g} m, 0), rise from
+       {STAIRS_RISE[0]:.2f} m (l = 0) to {STAIRS_RISE[-1]:.2f} m (l = {STAIRS_LEVELS - 1}), tread {STAIRS_TREAD:g} m. -->
+  <include file="go2.xml"/>
+
+  <option timestep="0.005" impratio="10"/>
+
+  <visual>
+    <headlight diffuse="0.6 0.6 0.6" ambient="0.3 0.3 0.3" specular="0 0 0"/>
+    <global azimuth="-130" elevation="-20" offwidth="1280" offheight="720"/>
+  </visual>
+
+  <asset>
+    <texture type="2d" name="groundplane" builtin="checker" mark="edge" rgb1="0.2 0.3 0.4"
+             rgb2="0.1 0.2 0.3" markrgb="0.8 0.8 0.8" width="100" height="100"/>
+    <material name="groundplane" texture="groundplane" texuniform="true" texrepeat="5 5" reflectance="0.2"/>
+    <material name="stairs" rgba="0.55 0.5 0.45 1"/>
+  </asset>
+
+  <default>
+    <geom contype="1" conaffinity="1" condim="3" friction="1.0"/>
+  </default>
+
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1" directional="true"/>
+    <geom name="floor" size="0 0 0.05" type="plane" material="groundplane"/>
+{geoms}
+  </worldbody>
+</mujoco>
+"""
+
+
+class Go2Stairs(Go2):
+    """Go2 on pit stairs with legged_gym's terrain curriculum: an env starts its episodes on the platform
+    of its level's tile; it moves up a level after leaving the pit (walking past the first step ring's
+    outer edge, 2.5 m) and down after covering less than half its commanded distance. The critic also
+    sees a 7 x 5 grid of terrain heights around the robot (x -0.4..0.8 m, y -0.3..0.3 m, yaw-aligned)."""
+
+    xml = os.path.join(GO2_ASSETS, "scene_stairs.xml")
+    init_max_level = 3
+    height_points_x, height_points_y = np.linspace(-0.4, 0.8, 7), np.linspace(-0.3, 0.3, 5)
+    height_map_res = 0.02
+
+    def __init__(self, num_envs, seed=0, device="cpu", **options):
+        self.level = np.random.default_rng(seed + 1).integers(0, self.init_max_level + 1, num_envs)
+        super().__init__(num_envs, seed=seed, device=device, **options)
+
+    def load_model(self):
+        model = super().load_model()
+        self._build_height_map(model)
+        return model
+
+    def _build_height_map(self, m):
+        # Rasterise the static boxes once; heights under the robot are then array lookups.
+        res = self.height_map_res
+        boxes = [g for g in range(m.ngeom) if m.geom_bodyid[g] == 0 and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX]
+        lo = np.min([m.geom_pos[g, :2] - m.geom_size[g, :2] for g in boxes], 0) - 1.0
+        hi = np.max([m.geom_pos[g, :2] + m.geom_size[g, :2] for g in boxes], 0) + 1.0
+        self.hmap_origin = lo
+        self.hmap = np.zeros(np.ceil((hi - lo) / res).astype(int) + 1)
+        for g in boxes:
+            (x0, y0), (x1, y1) = ((m.geom_pos[g, :2] + s * m.geom_size[g, :2] - lo) / res for s in (-1, 1))
+            top = m.geom_pos[g, 2] + m.geom_size[g, 2]
+            sl = np.s_[int(round(x0)):int(round(x1)), int(round(y0)):int(round(y1))]
+            self.hmap[sl] = np.maximum(self.hmap[sl], top)
+
+    def terrain_height(self, xy):
+        """Terrain height under world points xy [..., 2] (0 outside the terrain)."""
+        idx = np.floor((xy - self.hmap_origin) / self.height_map_res).astype(int)
+        inside = np.all((idx >= 0) & (idx < self.hmap.shape), -1)
+        idx = np.where(inside[..., None], idx, 0)
+        return np.where(inside, self.hmap[idx[..., 0], idx[..., 1]], 0.0)
+
+    def height_samples(self):
+        px, py = np.meshgrid(self.height_points_x, self.height_points_y, indexing="ij")
+        q = self.base_quat
+        yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        px, py = px.ravel()[None], py.ravel()[None]
+        xy = self.qpos[:, None, :2] + np.stack([c * px - s * py, s * px + c * py], -1)
+        return np.clip(self.qpos[:, 2:3] - 0.3 - self.terrain_height(xy), -1, 1)
+
+    def privileged(self):
+        return super().privileged() + [self.height_samples()]
+
+    def _reset_rows(self, rows):
+        ended = rows[self.ep_length[rows] > 0]
+        dist = np.linalg.norm(self.qpos[ended, :2] - self.origin[ended, :2], axis=1)
+        cmd_dist = np.linalg.norm(self.commands[ended, :2], axis=1) * self.max_episode_steps * self.dt
+        up = dist > STAIRS_PLATFORM + STAIRS_TREAD * (STAIRS_STEPS - 1)
+        down = ~up & (dist < 0.5 * cmd_dist)
+        level = self.level[ended] + up - down
+        top = level >= STAIRS_LEVELS  # solved the hardest tile: continue on a random one
+        level[top] = self.rng.integers(0, STAIRS_LEVELS, top.sum())
+        self.level[ended] = np.clip(level, 0, STAIRS_LEVELS - 1)
+        super()._reset_rows(rows)
+
+    def spawn_origin(self, rows):
+        origin = np.zeros((len(rows), 3))
+        origin[:, 0] = self.level[rows] * STAIRS_TILE
+        return origin
+
+
+TASKS["Go2"], TASKS["Go2Stairs"] = Go2, Go2Stairs
 
 
 if __name__ == "__main__":  # last, so that every section's tasks are registered

@@ -115,7 +115,7 @@ def check_metadata(meta):
             raise KeyError(key)
     if meta["joint_names"] != GO2_JOINTS:
         raise ValueError("joint_names are not the 12 Go2 joints in the order FL, FR, RL, RR x hip, thigh, calf")
-    if meta["act_dim"] != 12 or np.shape(meta["default_joint_pos"]) != (12,) or np.shape(meta["torque_limits"]) != (12,):
+    if meta["act_dim"] != 12 or any(np.shape(meta[k]) != (12,) for k in ("default_joint_pos", "torque_limits")):
         raise ValueError("act_dim, default_joint_pos and torque_limits must all have 12 entries")
     [float(meta[k]) for k in ("kp", "kd", "action_scale", "action_clip", "control_dt")]
     np.asarray(meta["default_joint_pos"] + meta["torque_limits"], dtype=np.float64)
@@ -182,7 +182,8 @@ class Go2:
             self.act.append(a)
             gain = model.actuator_gear[a, 0] * model.actuator_gainprm[a, 0]
             if model.actuator_ctrllimited[a]:
-                limits[i] = min(limits[i], gain * model.actuator_ctrlrange[a, 1], -gain * model.actuator_ctrlrange[a, 0])
+                lo, hi = gain * model.actuator_ctrlrange[a]
+                limits[i] = min(limits[i], hi, -lo)
             if model.actuator_forcelimited[a]:
                 limits[i] = min(limits[i], model.actuator_gear[a, 0] * model.actuator_forcerange[a, 1])
             if model.jnt_actfrclimited[j]:
@@ -299,7 +300,7 @@ def open_recorder(model, path, fps):
         import imageio.v2 as imageio
         writer = imageio.get_writer(path, fps=fps, macro_block_size=1)
     except Exception as e:
-        raise DeployError(f"cannot write video {path}: {str(e).splitlines()[0]} (mp4 needs: pip install imageio-ffmpeg)")
+        raise DeployError(f"cannot write video {path}: {str(e).splitlines()[0]} (mp4 needs imageio-ffmpeg)")
     try:
         renderer = mujoco.Renderer(model, height=480, width=640)
     except Exception as e:
@@ -357,25 +358,27 @@ def run(args):
     realtime = args.realtime or args.viewer
 
     viewer = writer = renderer = None
+    if args.viewer:
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise DeployError("--viewer needs a display (DISPLAY or WAYLAND_DISPLAY); headless, use --record")
+        try:
+            viewer = mujoco.viewer.launch_passive(model, data)
+        except Exception as e:
+            raise DeployError(f"--viewer cannot open a window: {str(e).splitlines()[0]}")
     if args.record:
         frame_every = max(1, round(1 / (30 * control_dt)))
         writer, renderer = open_recorder(model, args.record, fps=1 / (frame_every * control_dt))
         camera = mujoco.MjvCamera()
         camera.type, camera.trackbodyid = mujoco.mjtCamera.mjCAMERA_TRACKING, robot.base
         camera.distance, camera.elevation, camera.azimuth = 1.6, -20.0, 135.0
-    if args.viewer:
-        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise DeployError("--viewer needs a display (no DISPLAY or WAYLAND_DISPLAY); use --record to watch headless")
-        try:
-            viewer = mujoco.viewer.launch_passive(model, data)
-        except Exception as e:
-            raise DeployError(f"--viewer cannot open a window: {str(e).splitlines()[0]}")
 
     print(f"policy  {args.policy}  (env {meta.get('env')}, critic {meta.get('critic')}, "
           f"step {meta.get('global_step')}, obs {meta['obs_dim']}, act {meta['act_dim']})")
     print(f"model   {args.xml}  (IMU from {robot.imu_source})")
     print(f"rates   physics/PD {args.physics_hz} Hz, policy {1 / control_dt:g} Hz; kp {kp:g}, kd {kd:g}, "
           f"action scale {action_scale:g}; {'real time' if realtime else 'as fast as possible'}")
+    print(f"limits  torque hip/thigh/calf {'/'.join(f'{t:g}' for t in robot.torque_limits[:3])} N*m; "
+          f"fall at |roll| > {ROLL_LIMIT:g} or |pitch| > {PITCH_LIMIT:g} rad or base < {MIN_BASE_HEIGHT:g} m")
 
     robot.stand(model, data, default_q)
     q_target = default_q.copy()

@@ -427,6 +427,162 @@ def test_envs_bench_runs():
 
 # ===================================================================== envs.py (Go2)
 
+import json as _gjson
+import os as _gos
+
+import envs as _genvs
+import mujoco as _gmj
+
+_GO2_DIR = _gos.path.join(_gos.path.dirname(_gos.path.abspath(__file__)), "assets", "go2")
+_GO2_LEGS = ("FL", "FR", "RL", "RR")
+
+
+def _go2_make(name="Go2", n=4, **kw):
+    return _genvs.TASKS[name](n, seed=0, **{"noise": False, "randomize": False, **kw})
+
+
+def test_go2_model_matches_facts():
+    m = _gmj.MjModel.from_xml_path(_gos.path.join(_GO2_DIR, "scene.xml"))
+    assert m.opt.timestep == 0.005 and m.nq == 19 and m.nu == 12
+    assert abs(m.body_subtreemass[m.body("base").id] - 15.206) < 0.01  # Menagerie link masses
+    joints = [f"{l}_{p}_joint" for l in _GO2_LEGS for p in ("hip", "thigh", "calf")]
+    assert [m.joint(i + 1).name for i in range(12)] == joints == _genvs.GO2_JOINTS
+    assert [m.actuator(i).name for i in range(12)] == [j[:-6] for j in joints]
+    assert all(m.actuator(i).trnid[0] == m.joint(joints[i]).id for i in range(12))
+    ranges = {"hip": (-1.0472, 1.0472), "front_thigh": (-1.5708, 3.4907), "rear_thigh": (-0.5236, 4.5379),
+              "calf": (-2.7227, -0.83776)}
+    for j in joints:
+        kind = "calf" if "calf" in j else "hip" if "hip" in j else ("front_thigh" if j[0] == "F" else "rear_thigh")
+        np.testing.assert_allclose(m.joint(j).range, ranges[kind])
+        axis = [1, 0, 0] if kind == "hip" else [0, 1, 0]
+        np.testing.assert_allclose(m.joint(j).axis, axis)
+    np.testing.assert_allclose(m.actuator_ctrlrange[:3, 1], [23.7, 23.7, 35.55])  # unitree_rl_gym URDF efforts
+    for s in ("imu_gyro", "imu_quat"):
+        assert m.sensor(s).objid[0] == m.site("imu").id
+    np.testing.assert_allclose(m.site("imu").pos, [-0.02557, 0, 0.04232])
+    np.testing.assert_allclose(m.key("home").qpos[7:], _genvs.GO2_DEFAULT_Q)
+    assert not any(m.geom(i).type == _gmj.mjtGeom.mjGEOM_MESH for i in range(m.ngeom))
+
+
+def test_go2_stands_at_home_with_pd():
+    # The deploy loop's law on the bare model: torque motors, numpy PD at 200 Hz holding the default pose.
+    m = _gmj.MjModel.from_xml_path(_gos.path.join(_GO2_DIR, "scene.xml"))
+    d = _gmj.MjData(m)
+    _gmj.mj_resetDataKeyframe(m, d, m.key("home").id)
+    limit, z = m.actuator_ctrlrange[:, 1], []
+    for _ in range(400):
+        d.ctrl[:] = np.clip(20.0 * (_genvs.GO2_DEFAULT_Q - d.qpos[7:]) - 0.5 * d.qvel[6:], -limit, limit)
+        _gmj.mj_step(m, d)
+        z.append(d.qpos[2])
+    z = np.array(z)
+    # kp 20 lets the knees give 0.3 rad under the robot's weight, so the base sinks ~7 cm in the first
+    # 0.3 s (as in unitree_rl_gym); from 1 s on it must hold its height, upright, on its feet only.
+    assert z.min() > 0.22 and np.ptp(z[200:]) < 0.02
+    assert d.qpos[3] > 0.999
+    touching = {m.geom(c.geom2).name for c in d.contact[:d.ncon]} | {m.geom(c.geom1).name for c in d.contact[:d.ncon]}
+    assert touching == {"floor"} | {f"{l}_foot" for l in _GO2_LEGS}
+
+
+def test_go2_pd_is_the_training_law():
+    env = _go2_make(randomize=True, frame_skip=1)
+    env.reset()
+    rng = np.random.default_rng(0)
+    qpos, qvel = env.qpos.copy(), np.zeros((4, 18))
+    qpos[:, 7:] += rng.normal(0, 0.5, (4, 12))
+    qvel[:, 6:] = rng.normal(0, 3, (4, 12))
+    env.set_state(qpos, qvel)
+    action = rng.normal(0, 5, (4, 12))
+    env.physics_step(action)
+    target = _genvs.GO2_DEFAULT_Q + 0.25 * action
+    s = env.motor_strength[:, None]
+    tau = np.clip(s * (20.0 * (target - qpos[:, 7:]) - 0.5 * qvel[:, 6:]), -env.torque_limits, env.torque_limits)
+    np.testing.assert_allclose(env.tau, tau, atol=1e-9)
+    assert (np.abs(tau) == env.torque_limits).any() and np.ptp(env.motor_strength) > 0  # clipping exercised
+
+
+def test_go2_dims_and_metadata():
+    env = _go2_make()
+    assert (env.obs_dim, env.act_dim, env.critic_obs_dim) == (45, 12, 45 + 3 + 4 + 3)
+    assert env.max_episode_steps == 1000 and env.dt == 0.02
+    assert torch.all(env.action_low == -100) and torch.all(env.action_high == 100)
+    obs = env.reset()
+    assert obs.shape == (4, 45) and env.critic_obs().shape == (4, env.critic_obs_dim)
+    meta = _gjson.loads(_gjson.dumps(env.export_metadata()))
+    assert meta["joint_names"] == _genvs.GO2_JOINTS and meta["robot"] == "go2"
+    assert [t["name"] for t in meta["obs_terms"]] == ["base_ang_vel", "projected_gravity", "command",
+                                                      "joint_pos", "joint_vel", "last_action"]
+    assert sum(t["dim"] for t in meta["obs_terms"]) == 45
+    assert (meta["kp"], meta["kd"], meta["action_scale"], meta["control_dt"], meta["sim_dt"]) == (20, 0.5, 0.25, 0.02, 0.005)
+    # Layout: standing still at the home pose reads gravity (0, 0, -1), zero joint offsets, scaled command.
+    home = env.model.key("home").qpos
+    env.set_state(np.tile(home, (4, 1)), np.zeros((4, 18)))
+    o = env.observation()
+    np.testing.assert_allclose(o[:, 3:6], [[0, 0, -1]] * 4, atol=1e-6)
+    np.testing.assert_allclose(o[:, 6:9], env.commands * [2.0, 2.0, 0.25])
+    np.testing.assert_allclose(o[:, 9:21], 0, atol=1e-9)
+    np.testing.assert_allclose(o, env.critic_observation()[:, :45])
+
+
+def test_go2_rewards_finite_and_termination():
+    env = _go2_make("Go2", 8, randomize=True, noise=True)
+    env.reset()
+    for _ in range(30):
+        obs, r, term, trunc, info = env.step(torch.randn(8, 12))
+        assert torch.isfinite(obs).all() and torch.isfinite(r).all() and (r >= 0).all()
+        assert all(np.isfinite(v) for v in info["reward_terms"].values())
+    assert set(env.reward_scales) < set(info["reward_terms"])
+    upside_down = np.tile(env.model.key("home").qpos, (8, 1))
+    upside_down[:, 3:7] = [0, 1, 0, 0]
+    env.set_state(upside_down, np.zeros((8, 18)))
+    assert env.terminated().all()
+
+
+def test_go2_randomisation_changes_parameters():
+    plain, rand = _go2_make("Go2", 16), _go2_make("Go2", 16, randomize=True, noise=True)
+    rand.reset()
+    base = rand.model.body("base").id
+    mu, mass = rand.geom_friction[:, 0, 0].copy(), rand.body_mass[:, base].copy()
+    assert np.ptp(mu) > 0.1 and np.ptp(mass) > 0.2 and np.ptp(rand.motor_strength) > 0.02
+    np.testing.assert_allclose(mass - rand.model.body_mass[base], rand.added_mass)
+    assert np.ptp(rand.critic_observation()[:, -3:], axis=0).min() > 0  # friction, mass, strength seen
+    rand.reset()  # drawn again every episode
+    assert not np.allclose(rand.geom_friction[:, 0, 0], mu) and not np.allclose(rand.body_mass[:, base], mass)
+    assert not np.allclose(rand.observation(), rand.observation())  # fresh noise on every read
+    plain.reset()
+    np.testing.assert_array_equal(plain.observation(), plain.observation())
+    assert np.all(plain.friction == 1) and np.all(plain.motor_strength == 1)
+    pushed = _go2_make("Go2", 4, randomize=True, push_interval_steps=2)
+    pushed.reset()
+    pushed.step(torch.zeros(4, 12))
+    v = pushed.qvel[:, :2].copy()
+    pushed.step(torch.zeros(4, 12))
+    assert np.abs(pushed.qvel[:, :2] - v).max() > 0.1
+
+
+def test_go2_stairs_builds_and_steps():
+    with open(_gos.path.join(_GO2_DIR, "scene_stairs.xml")) as f:
+        assert f.read() == _genvs.go2_stairs_xml()
+    env = _go2_make("Go2Stairs", 4, randomize=True, noise=True)
+    assert env.obs_dim == 45 and env.critic_obs_dim == 45 + 10 + 35
+    env.reset()
+    np.testing.assert_allclose(env.qpos[:, 0], env.level * _genvs.STAIRS_TILE)
+    for _ in range(10):
+        obs, r, term, trunc, info = env.step(torch.randn(4, 12) * 0.3)
+        assert torch.isfinite(env.critic_obs()).all()
+    # The rasterised height map agrees with ray casts down onto the generated boxes.
+    m, d = env.model, _gmj.MjData(env.model)
+    _gmj.mj_forward(m, d)
+    for x, y in np.random.default_rng(0).uniform([-3, -8], [57, 8], (200, 2)):
+        dist = _gmj.mj_ray(m, d, np.array([x, y, 3.0]), np.array([0, 0, -1.0]), None, 1, -1, np.zeros(1, np.int32))
+        assert abs(3.0 - dist - env.terrain_height(np.array([x, y]))) < 1e-6
+    # Curriculum: walking out of the pit moves an env up a level.
+    level = env.level.copy()
+    env.qpos[:, 0] += 3.0
+    env.ep_length[:] = 500
+    env._reset_rows(np.arange(4))
+    assert np.all((env.level == level + 1) | (level == _genvs.STAIRS_LEVELS - 1))
+
+
 # ===================================================================== go2_deploy.py
 import functools as _dfunctools
 import json as _dj
@@ -500,18 +656,15 @@ def _deploy_obs(model, qpos, qvel, meta, command, last_action):
     return go2_deploy.observation(meta, gyro, quat, command, q, qdot, last_action)
 
 
-def _go2_env_without_noise(monkeypatch, randomize=True):
-    task = _go2_task()
-    if task is None:
+def _go2_env_without_noise(randomize=True):
+    if _go2_task() is None:
         pytest.skip("envs.py has no Go2 task yet")
-    monkeypatch.setattr(task, "noise", False)
-    monkeypatch.setattr(task, "randomize", randomize)
     import envs
-    return envs.make("Go2", num_envs=1, seed=0)
+    return envs.make("Go2", num_envs=1, seed=0, noise=False, randomize=randomize)
 
 
-def test_deploy_observation_equals_training_env_observation(monkeypatch):
-    env = _go2_env_without_noise(monkeypatch)
+def test_deploy_observation_equals_training_env_observation():
+    env = _go2_env_without_noise()
     meta = {**_go2_metadata(), **env.export_metadata()}
     go2_deploy.check_metadata(meta)
     rng = np.random.default_rng(0)
@@ -526,10 +679,10 @@ def test_deploy_observation_equals_training_env_observation(monkeypatch):
         np.testing.assert_allclose(obs_deploy, obs_env, atol=1e-5)
 
 
-def test_deploy_loop_at_training_rate_reproduces_env_rollout(monkeypatch, tmp_path):
+def test_deploy_loop_at_training_rate_reproduces_env_rollout(tmp_path):
     """Same policy, start state and command: go2_deploy at the training physics rate (its own sensors,
     observation and PD) follows the training env's rollout (PD inside MuJoCo's actuators)."""
-    env = _go2_env_without_noise(monkeypatch, randomize=False)
+    env = _go2_env_without_noise(randomize=False)
     policy_path = _untrained_policy(tmp_path / "policy.pt", out_gain=10.0)  # actions of ~0.1-1: it moves
     meta = _go2_metadata()
     ticks, cmd = 100, (0.5, 0.0, 0.0)
@@ -547,7 +700,8 @@ def test_deploy_loop_at_training_rate_reproduces_env_rollout(monkeypatch, tmp_pa
         with torch.no_grad():
             obs, _, terminated, truncated, _ = env.step(policy(obs))
         assert not (terminated | truncated).any()
-        vel.append(truth.base_velocity(env.datas[0]))
+        data.qpos[:], data.qvel[:] = env.qpos[0], env.qvel[0]
+        vel.append(truth.base_velocity(data))
     skip = round(go2_deploy.TRANSIENT_S / 0.02)
     np.testing.assert_allclose(result["segments"][0]["vel"], np.mean(vel[skip - 1:], 0), atol=2e-3)
     assert abs(result["segments"][0]["vel"][0]) > 0.01  # the check is not vacuous
@@ -564,7 +718,8 @@ def test_deploy_maps_actuators_and_imu_by_name_not_index(tmp_path):
     text = text[:text.index("<sensor>")] + text[text.index("</sensor>") + len("</sensor>"):]
     (tmp_path / "go2.xml").write_text(text)
     (tmp_path / "scene.xml").write_text((_DROOT / "assets/go2/scene.xml").read_text())
-    ref, shuffled = (_dmj.MjModel.from_xml_path(str(p)) for p in (_DROOT / "assets/go2/scene.xml", tmp_path / "scene.xml"))
+    ref = _dmj.MjModel.from_xml_path(str(_DROOT / "assets/go2/scene.xml"))
+    shuffled = _dmj.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
     assert shuffled.nsensor == 0 and shuffled.actuator(0).name == ref.actuator(ref.nu - 1).name
     meta, rng = _go2_metadata(), np.random.default_rng(1)
     qpos, qvel = _random_go2_state(ref, rng)
@@ -610,7 +765,8 @@ def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
 def test_deploy_refuses_bad_mjcf(tmp_path):
     policy = _untrained_policy(tmp_path / "policy.pt")
     (tmp_path / "broken.xml").write_text("<mujoco><worldbody><geom")
-    (tmp_path / "nojoints.xml").write_text('<mujoco><worldbody><body><freejoint/><geom size="0.1"/></body></worldbody></mujoco>')
+    (tmp_path / "nojoints.xml").write_text('<mujoco><worldbody><body><freejoint/><geom size="0.1"/></body>'
+                                           '</worldbody></mujoco>')
     servo = (_DROOT / "assets/go2/go2.xml").read_text().replace("<motor name=", '<position kp="20" name=')
     (tmp_path / "go2.xml").write_text(servo)
     (tmp_path / "scene.xml").write_text((_DROOT / "assets/go2/scene.xml").read_text())
@@ -619,7 +775,8 @@ def test_deploy_refuses_bad_mjcf(tmp_path):
         with pytest.raises(go2_deploy.DeployError, match=msg):
             go2_deploy.run(go2_deploy.Args(policy=policy, xml=str(tmp_path / xml), duration=0.1))
     p = _dsp.run([*_DEPLOY, "--policy", policy, "--xml", str(tmp_path / "broken.xml")], capture_output=True, text=True)
-    assert p.returncode != 0 and "Traceback" not in p.stderr and p.stderr.startswith("go2_deploy: error: cannot load MJCF")
+    assert p.returncode != 0 and "Traceback" not in p.stderr
+    assert p.stderr.startswith("go2_deploy: error: cannot load MJCF")
 
 
 # ===================================================================== toy.py
