@@ -244,7 +244,7 @@ def test_corrupt_resume_file_is_refused(tmp_path):
 
 
 SMALL = ["--num-envs", "16", "--num-steps", "8", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32",
-         "--checkpoint-every", "2"]
+         "--checkpoint-every", "2", "--threads", "1"]
 
 
 @pytest.mark.parametrize("critic", ["flow", "mse", "avc", "cve", "qd"])
