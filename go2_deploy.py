@@ -84,10 +84,12 @@ def load_policy(path):
         raise DeployError(f"policy {path} has no readable metadata.json (not an exported FlowCritic policy)")
     if not isinstance(meta, dict) or meta.get("format") != "flowcritic-policy/1":
         raise DeployError(f"policy {path}: metadata format is not flowcritic-policy/1")
+    if meta.get("robot") != "go2":
+        raise DeployError(f"policy {path} was trained on {meta.get('env')!r}, not on a Go2 task")
     try:
         check_metadata(meta)
     except KeyError as e:
-        raise DeployError(f"policy {path}: metadata lacks {e} (not a Go2 policy?)")
+        raise DeployError(f"policy {path}: metadata lacks {e}")
     except (TypeError, ValueError) as e:
         raise DeployError(f"policy {path}: metadata {e}")
     try:

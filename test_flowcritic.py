@@ -751,9 +751,11 @@ def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
     _untrained_policy(tmp_path / "meta48.pt", net_obs_dim=48, meta_obs_dim=48)  # obs_dim != sum of obs_terms
     (tmp_path / "garbage.pt").write_bytes(b"\x00not a policy" * 100)
     torch.jit.save(torch.jit.script(torch.nn.Linear(45, 12)), str(tmp_path / "nometa.pt"))
+    ant_meta = {"format": "flowcritic-policy/1", "env": "Ant", "obs_dim": 105, "act_dim": 8}
+    _dfc.export_policy(str(tmp_path / "ant.pt"), _dfc.Actor(105, 8, (8,)), _dfc.Normalizer(105), ant_meta)
     for name, msg in [("obs48.pt", "does not accept observations of size 45"), ("meta48.pt", "obs_dim 48 != 45"),
                       ("garbage.pt", "not a TorchScript file"), ("nometa.pt", "no readable metadata"),
-                      ("missing.pt", "not found")]:
+                      ("missing.pt", "not found"), ("ant.pt", "trained on 'Ant', not on a Go2 task")]:
         with pytest.raises(go2_deploy.DeployError, match=msg):
             go2_deploy.load_policy(str(tmp_path / name))
     p = _dsp.run([*_DEPLOY, "--policy", str(tmp_path / "obs48.pt")], capture_output=True, text=True, timeout=120)
