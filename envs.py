@@ -774,6 +774,10 @@ def reward_stand_still(q, default_q, cmd):
     return np.sum(np.abs(q - default_q), 1) * (np.linalg.norm(cmd, axis=1) < 0.01)
 
 
+def reward_base_height(height, target=0.28):
+    return (height - target) ** 2
+
+
 class Go2(MujocoVecEnv):
     """Go2 velocity tracking on flat ground. Any class attribute below is also a keyword option, e.g.
     envs.make("Go2", n, noise=False, randomize=False) for deterministic tests and deploy parity:
@@ -790,6 +794,7 @@ class Go2(MujocoVecEnv):
         "tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5, "lin_vel_z": -2.0, "ang_vel_xy": -0.05,
         "orientation": -5.0, "torques": -2e-4, "dof_acc": -2.5e-7, "action_rate": -0.01,
         "feet_air_time": 1.0, "collision": -1.0, "dof_pos_limits": -10.0, "stand_still": -0.1,
+        "base_height": -20.0,  # legged_gym's term (its Go2 scale is 0): without it PPO settles in a 0.14 m crouch
     }
     command_range = np.array([1.0, 0.6, 1.0])  # |vx|, |vy| m/s, |yaw rate| rad/s
     command_resample_steps = 250  # every 5 s
@@ -943,6 +948,7 @@ class Go2(MujocoVecEnv):
                                                          for l in ("FL", "FR", "RL", "RR")])),
             "dof_pos_limits": reward_dof_pos_limits(q, self.soft_low, self.soft_high),
             "stand_still": reward_stand_still(q, GO2_DEFAULT_Q, cmd),
+            "base_height": reward_base_height(self.qpos[:, 2] - self.terrain_height(self.qpos[:, :2])),
         }
         terms = {k: self.reward_scales[k] * raw[k] * self.dt for k in self.reward_scales}
         # legged_gym only_positive_rewards, as a term so the base sum stays a plain sum.
@@ -957,6 +963,9 @@ class Go2(MujocoVecEnv):
 
     def spawn_origin(self, rows):
         return np.zeros((len(rows), 3))
+
+    def terrain_height(self, xy):
+        return np.zeros(xy.shape[:-1])
 
     def _reset_rows(self, rows):
         # legged_gym reset_idx: batched draws from one generator, written into the batch's state rows.
