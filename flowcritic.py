@@ -164,6 +164,14 @@ class Actor(nn.Module):
         return torch.distributions.Normal(mean, self.logstd.exp().expand_as(mean))
 
 
+def linear_relu(x, lin):
+    """relu(lin(x)). In bf16 on the CPU this is oneDNN's fused linear+ReLU, which saves a pass over
+    the activations: the return sampling runs ~1.4x faster on this machine (see README, benchmark)."""
+    if x.dtype == torch.bfloat16 and x.device.type == "cpu" and not torch.is_grad_enabled():
+        return torch.ops.mkldnn._linear_pointwise(x, lin.weight, lin.bias, "relu", [], "")
+    return torch.relu(lin(x))
+
+
 class VelocityField(nn.Module):
     """f_theta(o, t, s): velocity of the return sample o at flow time t, conditioned on the state s.
 
@@ -184,8 +192,11 @@ class VelocityField(nn.Module):
 
     def velocity(self, h, o, t):
         w = self.net[0].weight
-        x = h + o * w[:, self.obs_dim] + t * w[:, self.obs_dim + 1]
-        return self.net[1:](x).squeeze(-1)
+        x = torch.relu(h + o * w[:, self.obs_dim] + t * w[:, self.obs_dim + 1])
+        *hidden, out = (m for m in self.net if isinstance(m, nn.Linear))
+        for lin in hidden[1:]:
+            x = linear_relu(x, lin)
+        return out(x).squeeze(-1)
 
     def forward(self, obs, o, t):
         return self.net(torch.cat([obs, o[:, None], t[:, None]], -1)).squeeze(-1)
@@ -711,15 +722,24 @@ def benchmark(args):
     print(f"matmul peak ({x.shape[0]}x{dims[0]} @ {dims[0]}x{dims[0]}): fp32 {peaks[torch.float32]:.0f} GFLOP/s, "
           f"bf16 {peaks[torch.bfloat16]:.0f} GFLOP/s")
 
-    env = envs.make(args.env, 1, seed=0)
-    obs_dim = env.critic_obs_dim
-    env.close()
     n_states = (args.num_steps + 1) * args.num_envs
-    field = VelocityField(obs_dim, args.critic_hidden)
+    env = envs.make(args.env, args.num_envs, seed=0, **json.loads(args.env_kwargs))
+    obs_dim = env.critic_obs_dim
+    field, cobs_norm = VelocityField(obs_dim, args.critic_hidden), Normalizer(obs_dim)
+    if args.resume:  # a trained field (e.g. runs/ant_flow/checkpoint.pt) for the bf16-vs-fp32 comparison
+        ckpt = load_checkpoint(args.resume)
+        field.load_state_dict({k[len("field."):]: v for k, v in ckpt["critic"].items()})
+        cobs_norm.load_state_dict(ckpt["cobs_norm"])
+    states = [env.reset()]  # real states: the first steps of episodes under random actions
+    while len(states) * args.num_envs < n_states:
+        lo, hi = env.action_low, env.action_high
+        env.step(lo + (hi - lo) * torch.rand(args.num_envs, env.act_dim))
+        states.append(env.critic_obs())
+    env.close()
     sizes = [obs_dim + 2, *args.critic_hidden, 1]
     flops_per_eval = 2 * sum(sizes[i + 1] * sizes[i] for i in range(1, len(sizes) - 1)) + 2 * 2 * sizes[1]
     flops = n_states * args.n_samples * args.ode_steps * flops_per_eval + 2 * n_states * obs_dim * sizes[1]
-    obs = torch.randn(n_states, obs_dim)
+    obs = cobs_norm(torch.cat(states)[:n_states])
     eps = torch.randn(n_states, args.n_samples)
     res = {}
     for name, bf16 in (("fp32", False), ("bf16", True)):
@@ -735,13 +755,15 @@ def benchmark(args):
               f"in {el:.2f}s = {flops / el / 1e9:.0f} GFLOP/s ({flops / el / 1e9 / peak:.0%} of {name} matmul peak)")
     v32, v16 = truncated_mean(res["fp32"], args.trunc_m), truncated_mean(res["bf16"], args.trunc_m)
     c32, c16 = coefficient_of_variation(res["fp32"]), coefficient_of_variation(res["bf16"])
-    print(f"bf16 vs fp32 (untrained field): max |dV_trunc| {(v32 - v16).abs().max():.2e}, "
-          f"mean |dCoV| {(c32 - c16).abs().mean():.2e}")
+    rel = ((c32 - c16).abs() / c32.abs().clamp_min(1e-3)).median()
+    print(f"bf16 vs fp32 ({'trained field: ' + args.resume if args.resume else 'untrained field'}): "
+          f"|dV_trunc| mean {(v32 - v16).abs().mean():.2e} max {(v32 - v16).abs().max():.2e} "
+          f"(|V_trunc| mean {v32.abs().mean():.2f}), CoV median relative difference {rel:.2%}")
 
     times = {}
     for critic in ("mse", "flow"):
         a = copy.copy(args)
-        a.critic, a.bench, a.run_dir = critic, False, os.path.join("runs", f"bench_{critic}")
+        a.critic, a.bench, a.resume, a.run_dir = critic, False, None, os.path.join("runs", f"bench_{critic}")
         a.total_timesteps, a.checkpoint_every = 10**12, 10**9
         it = []
         train(a, max_iterations=4, quiet=True, iter_times=it)
@@ -758,7 +780,7 @@ def main():
         if args.resume:
             ckpt = load_checkpoint(args.resume)
             total = args.total_timesteps if "--total-timesteps" in " ".join(sys.argv) else None
-            args = Args(**{**ckpt["args"], "resume": args.resume})
+            args = Args(**{**ckpt["args"], "resume": args.resume, "bench": args.bench})
             args.actor_hidden, args.critic_hidden = tuple(args.actor_hidden), tuple(args.critic_hidden)
             if total:
                 args.total_timesteps = total

@@ -44,6 +44,17 @@ def test_sample_returns_matches_explicit_euler_loop():
     torch.testing.assert_close(z, ref, rtol=1e-5, atol=1e-5)
 
 
+def test_fused_bf16_sampling_path_equals_plain_bf16_path():
+    import copy
+
+    f = copy.deepcopy(_field(7, (64, 64, 64))).to(torch.bfloat16)
+    obs, eps = torch.randn(300, 7), torch.randn(300, 10)
+    with torch.inference_mode():
+        fused = fc.sample_returns(f, obs, eps)  # oneDNN linear+ReLU (grad disabled)
+    plain = fc.sample_returns(f, obs, eps).detach()  # grad enabled: plain linear, relu
+    torch.testing.assert_close(fused, plain)
+
+
 def test_truncated_mean_drops_the_m_largest():
     z = torch.randn(6, 10)
     for m in (0, 1, 3):
