@@ -573,7 +573,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
     while iteration < num_iterations:
         iteration += 1
         t_collect = time.time()
-        ep_returns, unstable = [], 0
+        ep_returns, ep_lengths, unstable, reward_terms = [], [], 0, {}
         # -- 1. collect N_e x T transitions with the current policy (Algorithm 1, line 3)
         final_cobs, trunc_idx = [], []
         with torch.inference_mode():
@@ -594,6 +594,9 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                 unstable += info.get("unstable", 0)
                 if len(info["episode_return"]):
                     ep_returns += info["episode_return"].tolist()
+                    ep_lengths += info["episode_length"].tolist()
+                for k, v in info.get("reward_terms", {}).items():  # per-step batch means, for logging
+                    reward_terms[k] = reward_terms.get(k, 0.0) + v / T
                 global_step += N
         t_learn = time.time()
 
@@ -674,6 +677,8 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
             "losses/entropy": entropy.item(), "losses/approx_kl": approx_kl.item(),
             "losses/clipfrac": float(np.mean(clipfracs)), "losses/explained_variance": explained_var,
             "charts/unstable_resets": unstable,
+            "charts/episodic_length": float(np.mean(ep_lengths)) if ep_lengths else float("nan"),
+            **{f"rewards/{k}": v for k, v in reward_terms.items()},
         }
         if args.critic == "flow":
             scalars["losses/flow_loss"] = v_loss.item()
