@@ -2,11 +2,12 @@
   <!--
   Unitree Go2 from primitive geoms (boxes, capsules, spheres; no meshes).
   Kinematics, link masses and inertias (principal-axis form), joint axes and ranges, collision
-  sizes and the imu site follow MuJoCo Menagerie unitree_go2/go2.xml; cylinders are replaced by
-  capsules or spheres of the same radius.
+  sizes and the imu site follow MuJoCo Menagerie unitree_go2/go2.xml; its cylinders become capsules
+  or spheres of the same radius (the two shin cylinders one capsule) and its meshes are not used.
   Torque limits follow the unitree_rl_gym training URDF (hip 23.7, thigh 23.7, calf 35.55 N*m),
   the limits its PD clips to and the ones in its MuJoCo deploy model (Menagerie has calf 45.43).
-  Joint and actuator order: FL, FR, RL, RR x (hip, thigh, calf), the same as qpos.
+  Joint and actuator order: FL, FR, RL, RR x (hip, thigh, calf), the same as qpos. Joint damping
+  0.01 (unitree_ros), armature 0.01 (Menagerie), no joint friction (as in unitree_rl_gym training).
   Legs collide only with the world, never with each other (self-collisions off, as in legged_gym).
   The `home` keyframe is the unitree_rl_gym default joint pose with the feet on the floor.
   -->
