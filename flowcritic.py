@@ -530,7 +530,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
         global_step, iteration, history = ckpt["global_step"], ckpt["iteration"], [tuple(h) for h in ckpt["history"]]
 
     run_name = f"{args.env}__{args.exp_name}__{args.critic}__{args.seed}__{int(time.time())}"
-    run_dir = args.run_dir or os.path.join("runs", run_name)
+    run_dir = args.run_dir = args.run_dir or os.path.join("runs", run_name)  # saved: --resume continues here
     os.makedirs(run_dir, exist_ok=True)
     from torch.utils.tensorboard import SummaryWriter
 
