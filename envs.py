@@ -1070,7 +1070,8 @@ class Go2Stairs(Go2):
     height_map_res = 0.02
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
-        self.level = np.random.default_rng(seed + 1).integers(0, self.init_max_level + 1, num_envs)
+        top = options.get("init_max_level", self.init_max_level)
+        self.level = np.random.default_rng(seed + 1).integers(0, top + 1, num_envs)
         super().__init__(num_envs, seed=seed, device=device, **options)
 
     def load_model(self):

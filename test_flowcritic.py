@@ -577,6 +577,7 @@ def test_go2_stairs_builds_and_steps():
     assert env.obs_dim == 45 and env.critic_obs_dim == 45 + 10 + 35
     env.reset()
     np.testing.assert_allclose(env.qpos[:, 0], env.level * _genvs.STAIRS_TILE)
+    assert np.all(_go2_make("Go2Stairs", 4, init_max_level=0).level == 0)
     for _ in range(10):
         obs, r, term, trunc, info = env.step(torch.randn(4, 12) * 0.3)
         assert torch.isfinite(env.critic_obs()).all()
