@@ -239,9 +239,13 @@ class MujocoVecEnv:
     def terminated(self):
         return np.zeros(self.num_envs, dtype=bool)
 
+    reset_noise_scale = 0.0
+
     def reset_state(self, rng):
-        """qpos [nq], qvel [nv] of a new episode, drawn with this env's generator."""
-        raise NotImplementedError
+        """qpos [nq], qvel [nv] of a new episode, drawn with this env's generator. Default: Gymnasium
+        v5's uniform noise of +-reset_noise_scale on both (Ant and HalfCheetah draw qvel normal)."""
+        s = self.reset_noise_scale
+        return self.init_qpos + rng.uniform(-s, s, self.model.nq), self.init_qvel + rng.uniform(-s, s, self.model.nv)
 
     def pre_step(self):
         return None
@@ -430,11 +434,6 @@ class Humanoid(MujocoVecEnv):
     def terminated(self):
         return ~self.healthy()
 
-    def reset_state(self, rng):
-        s = self.reset_noise_scale
-        qpos = self.init_qpos + rng.uniform(-s, s, self.model.nq)
-        return qpos, self.init_qvel + rng.uniform(-s, s, self.model.nv)
-
 
 class HalfCheetah(MujocoVecEnv):
     """gymnasium/envs/mujoco/half_cheetah_v5.py at default arguments (never terminates)."""
@@ -492,11 +491,6 @@ class Hopper(MujocoVecEnv):
 
     def terminated(self):
         return ~self.healthy()
-
-    def reset_state(self, rng):
-        s = self.reset_noise_scale
-        qpos = self.init_qpos + rng.uniform(-s, s, self.model.nq)
-        return qpos, self.init_qvel + rng.uniform(-s, s, self.model.nv)
 
 
 class Walker2d(Hopper):
