@@ -990,6 +990,7 @@ class Go2(MujocoVecEnv):
         return {"robot": "go2", "joint_names": GO2_JOINTS, "default_joint_pos": GO2_DEFAULT_Q.tolist(),
                 "kp": self.kp, "kd": self.kd, "torque_limits": self.torque_limits.tolist(),
                 "action_scale": self.action_scale, "action_clip": self.action_clip,
+                "clamp_targets_to_joint_range": False,  # the PD acts on the unclamped target, as in legged_gym
                 "control_dt": self.dt, "sim_dt": float(self.model.opt.timestep),
                 "obs_terms": [{"name": k, "dim": len(s), "scale": list(s)} for k, s in GO2_OBS_SCALES.items()]}
 

@@ -55,6 +55,10 @@ class Args:
     """constant command VX VY WZ (m/s, m/s, rad/s); default: the built-in command script"""
     duration: float | None = None
     """seconds of simulated time; default: the script's length, or 20 s with --cmd"""
+    clamp_targets: bool = False
+    """clamp joint targets to the MJCF joint ranges; the default follows the policy's metadata
+    (clamp_targets_to_joint_range): training applies the PD to the unclamped target, and a clamp the
+    policy never saw weakens the hip torque it uses near the abduction limits (halving lateral speed)"""
     realtime: bool = False
     """pace the loop to the wall clock and count overruns (always on with --viewer)"""
     viewer: bool = False
@@ -357,6 +361,7 @@ def run(args):
     default_q = np.asarray(meta["default_joint_pos"], dtype=np.float64)
     kp, kd = float(meta["kp"]), float(meta["kd"])
     action_scale, action_clip = float(meta["action_scale"]), float(meta["action_clip"])
+    clamp_targets = args.clamp_targets or bool(meta.get("clamp_targets_to_joint_range", False))
     realtime = args.realtime or args.viewer
 
     viewer = writer = renderer = None
@@ -418,7 +423,9 @@ def run(args):
                             fall, fall_tick = "policy output is not finite", tick
                         else:
                             last_action = np.clip(action, -action_clip, action_clip)
-                            q_target = np.clip(default_q + action_scale * last_action, robot.q_low, robot.q_high)
+                            q_target = default_q + action_scale * last_action
+                            if clamp_targets:
+                                q_target = np.clip(q_target, robot.q_low, robot.q_high)
                     log_tick.append(tick)
                     log_vel.append(robot.base_velocity(data))
                 if fall is None:
