@@ -69,6 +69,17 @@ class Args:
     """physics and PD rate; a multiple of the policy's control rate"""
 
 
+def lock_memory():
+    """mlockall, as real-time control loops do: pages of a process that sleeps between periods may
+    otherwise be reclaimed and fault back in mid-period. Best effort (needs the privilege)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).mlockall(1 | 2)  # MCL_CURRENT | MCL_FUTURE
+    except (OSError, AttributeError):
+        pass
+
+
 class DeployError(Exception):
     """Bad input: reported as one line on stderr, exit status 1."""
 
@@ -393,6 +404,8 @@ def run(args):
     fall, fall_tick = None, None
     log_tick, log_vel = [], []
     inference_ms, tick_ms, overruns = [], [], 0
+    if realtime:
+        lock_memory()
     t_start = t_period0 = time.perf_counter()
     seg = 0
     try:
