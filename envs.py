@@ -240,12 +240,15 @@ class MujocoVecEnv:
         return np.zeros(self.num_envs, dtype=bool)
 
     reset_noise_scale = 0.0
+    reset_qvel_normal = False  # Ant and HalfCheetah v5 draw the qvel noise from N(0, scale^2)
 
     def reset_state(self, rng):
         """qpos [nq], qvel [nv] of a new episode, drawn with this env's generator. Default: Gymnasium
-        v5's uniform noise of +-reset_noise_scale on both (Ant and HalfCheetah draw qvel normal)."""
+        v5's noise of +-reset_noise_scale, uniform on qpos, uniform or normal on qvel."""
         s = self.reset_noise_scale
-        return self.init_qpos + rng.uniform(-s, s, self.model.nq), self.init_qvel + rng.uniform(-s, s, self.model.nv)
+        qpos = self.init_qpos + rng.uniform(-s, s, self.model.nq)
+        noise = s * rng.standard_normal(self.model.nv) if self.reset_qvel_normal else rng.uniform(-s, s, self.model.nv)
+        return qpos, self.init_qvel + noise
 
     def pre_step(self):
         return None
@@ -354,6 +357,7 @@ class MujocoVecEnv:
 # ---------------------------------------------------------------- Gymnasium v5 tasks
 class Ant(MujocoVecEnv):
     """gymnasium/envs/mujoco/ant_v5.py at default arguments."""
+    reset_qvel_normal = True
 
     xml = os.path.join(GYM_ASSETS, "ant.xml")
     frame_skip = 5
@@ -387,11 +391,6 @@ class Ant(MujocoVecEnv):
 
     def terminated(self):
         return ~self.healthy()
-
-    def reset_state(self, rng):
-        s = self.reset_noise_scale
-        qpos = self.init_qpos + rng.uniform(-s, s, self.model.nq)
-        return qpos, self.init_qvel + s * rng.standard_normal(self.model.nv)
 
 
 class Humanoid(MujocoVecEnv):
@@ -437,6 +436,7 @@ class Humanoid(MujocoVecEnv):
 
 class HalfCheetah(MujocoVecEnv):
     """gymnasium/envs/mujoco/half_cheetah_v5.py at default arguments (never terminates)."""
+    reset_qvel_normal = True
 
     xml = os.path.join(GYM_ASSETS, "half_cheetah.xml")
     frame_skip = 5
@@ -453,11 +453,6 @@ class HalfCheetah(MujocoVecEnv):
             "forward": self.forward_reward_weight * (self.qpos[:, 0] - before) / self.dt,
             "ctrl_cost": -self.ctrl_cost_weight * np.square(action).sum(1),
         }
-
-    def reset_state(self, rng):
-        s = self.reset_noise_scale
-        qpos = self.init_qpos + rng.uniform(-s, s, self.model.nq)
-        return qpos, self.init_qvel + s * rng.standard_normal(self.model.nv)
 
 
 class Hopper(MujocoVecEnv):

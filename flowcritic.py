@@ -650,7 +650,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                 actor_opt.step()
                 with torch.no_grad():
                     approx_kl = ((logratio.exp() - 1) - logratio).mean()
-                    clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean().item())
+                    clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean())
 
         # The normalisers move only between iterations: rollout, values and update see the same stats.
         if args.norm_obs:
@@ -675,7 +675,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
             "charts/collect_time": t_learn - t_collect, "charts/learn_time": now - t_learn,
             "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
             "losses/entropy": entropy.item(), "losses/approx_kl": approx_kl.item(),
-            "losses/clipfrac": float(np.mean(clipfracs)), "losses/explained_variance": explained_var,
+            "losses/clipfrac": torch.stack(clipfracs).mean().item(), "losses/explained_variance": explained_var,
             "charts/unstable_resets": unstable,
             "charts/episodic_length": float(np.mean(ep_lengths)) if ep_lengths else float("nan"),
             **{f"rewards/{k}": v for k, v in reward_terms.items()},
@@ -689,7 +689,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
             eta = (num_iterations - iteration) * batch_size / max(sps, 1)
             print(f"iter {iteration}/{num_iterations} step {global_step} return {mean_ret:.1f} SPS {sps} "
                   f"(collect {t_learn - t_collect:.2f}s learn {now - t_learn:.2f}s) "
-                  f"v_loss {v_loss.item():.4f} cov {scalars['charts/cov_mean']:.3f} ETA {eta / 60:.1f} min", flush=True)
+                  f"v_loss {scalars['losses/value_loss']:.4f} cov {scalars['charts/cov_mean']:.3f} ETA {eta / 60:.1f} min", flush=True)
         if iteration % args.checkpoint_every == 0 or iteration == num_iterations:
             save(os.path.join(run_dir, "checkpoint.pt"))
 
