@@ -357,8 +357,8 @@ class MujocoVecEnv:
 # ---------------------------------------------------------------- Gymnasium v5 tasks
 class Ant(MujocoVecEnv):
     """gymnasium/envs/mujoco/ant_v5.py at default arguments."""
-    reset_qvel_normal = True
 
+    reset_qvel_normal = True
     xml = os.path.join(GYM_ASSETS, "ant.xml")
     frame_skip = 5
     fields = ("xpos", "cfrc_ext")
@@ -436,8 +436,8 @@ class Humanoid(MujocoVecEnv):
 
 class HalfCheetah(MujocoVecEnv):
     """gymnasium/envs/mujoco/half_cheetah_v5.py at default arguments (never terminates)."""
-    reset_qvel_normal = True
 
+    reset_qvel_normal = True
     xml = os.path.join(GYM_ASSETS, "half_cheetah.xml")
     frame_skip = 5
     forward_reward_weight, ctrl_cost_weight, reset_noise_scale = 1.0, 0.1, 0.1
