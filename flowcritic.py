@@ -17,8 +17,9 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
-from typing import Optional
+import signal
+from dataclasses import asdict, dataclass, replace
+from typing import Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -37,20 +38,24 @@ class Args:
     """value model: flow (FlowCritic), mse (PPO), avc (mean of 5), cve (min of 5), qd (51 quantiles)"""
     exp_name: str = "flowcritic"
     """name of this experiment, part of the run name"""
+    preset: Literal["cpu", "paper"] = "cpu"
+    """cpu: sized for a 2-core CPU, 1M steps (see PRESETS); paper: Table I as published. Explicit flags override it"""
     seed: int = 1
     """seed of the experiment (torch, numpy and the environments)"""
     total_timesteps: int = 30_000_000
-    """total environment steps of the run"""
+    """total environment steps of the run (Table I: 30M)"""
     num_envs: int = 1024
-    """N_e: number of parallel environments (Table I)"""
+    """N_e: number of parallel environments (Table I: 1024)"""
     num_steps: int = 16
-    """T: rollout length per environment and iteration (Table I)"""
+    """T: rollout length per environment and iteration (Table I: 16)"""
     update_epochs: int = 4
-    """K: epochs over the iteration's data (Table I)"""
+    """K: epochs over the iteration's data (Table I: 4)"""
     num_minibatches: int = 2
     """minibatches per epoch (Table I: 2 minibatches of 8192)"""
     learning_rate: float = 5e-4
-    """Adam learning rate of both the actor and the critic optimiser (Table I)"""
+    """Adam learning rate of both the actor and the critic optimiser (Table I: 5e-4)"""
+    anneal_lr: bool = False
+    """anneal both learning rates linearly to 0 over the run (CleanRL; not in Table I)"""
     gamma: float = 0.99
     """discount factor"""
     gae_lambda: float = 0.95
@@ -89,18 +94,22 @@ class Args:
     """running mean/std observation normalisation (saved with the model, baked into the export)"""
     scale_rewards: bool = True
     """divide rewards by a running std of the discounted return (no mean shift, see RewardScaler)"""
-    bf16: bool = True
-    """bf16 for the return-sampling pass (V_hat and CoV stay within tolerance of fp32, see README)"""
+    bf16: Literal["auto", "on", "off"] = "auto"
+    """bf16 for the return-sampling pass; auto: on where a quick check at start-up finds it faster than fp32"""
     cuda: bool = False
     """use CUDA when available"""
     threads: int = 0
     """torch CPU threads (0: all cores)"""
     checkpoint_every: int = 50
-    """write a checkpoint every this many iterations (and at the end)"""
+    """write a checkpoint every this many iterations (and at the end, and when stopped by a signal)"""
+    eval_every: int = 200_000
+    """evaluate the deterministic policy every this many env steps (the paper: 200k; 0: never)"""
+    eval_episodes: int = 10
+    """episodes per evaluation, one per evaluation env, run in parallel"""
     resume: Optional[str] = None
-    """checkpoint to continue from (its arguments are used; --total-timesteps may extend the run)"""
+    """checkpoint to continue from, in its own folder; run-time flags (--total-timesteps, --threads, --run-dir, ...) may change"""
     run_dir: Optional[str] = None
-    """output folder (default: runs/{env}__{exp_name}__{critic}__{seed}__{time})"""
+    """output folder, must not hold a run (default: runs/{env}__{exp_name}__{critic}__{seed}__{time})"""
     track: bool = False
     """log to Weights & Biases (needs `pip install wandb`)"""
     wandb_project: str = "flowcritic"
@@ -112,6 +121,21 @@ class Args:
 
 
 CRITICS = ("flow", "mse", "avc", "cve", "qd")
+
+# Table I is sized for 1024 GPU envs and 30M steps: on a 2-core CPU it runs ~1.5k steps/s and its 16k-step
+# batches give 1,464 gradient steps in 3M env steps. The cpu preset is CleanRL's ppo_continuous_action
+# budget (2048-step batches, 10 epochs x 32 minibatches, lr 3e-4 annealed, 64x64 actor), stepped as 8
+# batched envs x 256 steps instead of 1 env x 2048, for 1M steps; every FlowCritic setting (n, m,
+# delta, alpha, ODE steps) stays at Table I. Why each value: README, "A configuration for a CPU".
+PRESETS = {
+    "paper": {},
+    "cpu": dict(total_timesteps=1_000_000, num_envs=8, num_steps=256, update_epochs=10, num_minibatches=32,
+                learning_rate=3e-4, anneal_lr=True, max_grad_norm=0.5, actor_hidden=(64, 64),
+                critic_hidden=(256, 256), eval_every=50_000),
+}
+# What a resumed run may change: where and how it runs, not what it computes.
+RUNTIME_FIELDS = {"total_timesteps", "threads", "cuda", "checkpoint_every", "eval_every", "eval_episodes",
+                  "resume", "run_dir", "track", "wandb_project", "bench", "exp_name"}
 
 
 # ----------------------------------------------------------------------------- networks
@@ -161,7 +185,8 @@ class Actor(nn.Module):
 
     def dist(self, obs):
         mean = self.mean(obs)
-        return torch.distributions.Normal(mean, self.logstd.exp().expand_as(mean))
+        # validate_args=False: a diverged (NaN) mean is reported by train() in one line, not a tensor dump
+        return torch.distributions.Normal(mean, self.logstd.exp().expand_as(mean), validate_args=False)
 
 
 def linear_relu(x, lin):
@@ -325,12 +350,13 @@ class FlowCritic(nn.Module):
         super().__init__()
         self.field = VelocityField(obs_dim, args.critic_hidden)
         self.args = args
+        self.bf16 = args.bf16 == "on"  # train() resolves "auto" per machine (bf16_is_faster)
 
     @torch.inference_mode()
     def evaluate(self, obs):
         a = self.args
         eps = torch.randn(obs.shape[0], a.n_samples, device=obs.device)
-        field = copy.deepcopy(self.field).to(torch.bfloat16) if a.bf16 else self.field
+        field = copy.deepcopy(self.field).to(torch.bfloat16) if self.bf16 else self.field
         z = sample_returns(field, obs, eps, a.ode_steps)
         # The single sample F(s_t, eps_t) of the target (Eq. 14-15) is sample 0 of the n, so zeta_t
         # and zeta_{t+1} share the prior sample of s_{t+1} and the target telescopes as in GAE.
@@ -421,6 +447,13 @@ class RewardScaler:
         self.stats = Normalizer(1).to(device)
         self.gamma = gamma
 
+    def state_dict(self):
+        return {"ret": self.ret, **self.stats.state_dict()}
+
+    def load_state_dict(self, state):
+        self.ret.copy_(state.pop("ret"))
+        self.stats.load_state_dict(state)
+
     def __call__(self, reward, dones):
         self.ret = self.ret * self.gamma + reward
         self.stats.update(self.ret[:, None].float())
@@ -456,69 +489,195 @@ def load_policy(path):
     return module, json.loads(extra["metadata.json"])
 
 
+CHECKPOINT_FORMAT = "flowcritic-checkpoint/1"
+RUN_FILES = ("checkpoint.pt", "policy.pt", "summary.json")
+
+
 def save_checkpoint(path, state):
     tmp = f"{path}.tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path)  # atomic: a run killed mid-write leaves the previous checkpoint intact
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)  # atomic: a run killed mid-write leaves the previous checkpoint intact
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def load_checkpoint(path):
     if not os.path.isfile(path):
         raise ValueError(f"--resume: no such checkpoint file: {path}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise ValueError(f"--resume: cannot read checkpoint {path}: {type(e).__name__}: {str(e).splitlines()[0]}")
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"--resume: {path} is not a {CHECKPOINT_FORMAT} checkpoint written by flowcritic.py")
+    return ckpt
+
+
+def holds_run(folder):
+    return os.path.isdir(folder) and any(
+        f in RUN_FILES or f.startswith("events.out.tfevents") for f in os.listdir(folder))
+
+
+def check_writable(folder, flag):
+    """The folder, or the nearest existing folder above it, must be writable; nothing is created here."""
+    probe = os.path.abspath(folder)
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.path.isdir(probe) or not os.access(probe, os.W_OK):
+        raise ValueError(f"{flag}: cannot write to {folder} ({probe} is not a writable folder)")
 
 
 def check_args(args):
     """Bad input fails before any work, with one clear line."""
+    def need(ok, msg):
+        if not ok:
+            raise ValueError(msg)
+
     if args.critic not in CRITICS:
         raise ValueError(f"unknown critic {args.critic!r}; valid: {', '.join(CRITICS)}")
-    if args.num_envs < 1:
-        raise ValueError(f"--num-envs must be >= 1, got {args.num_envs}")
-    if args.num_steps < 1:
-        raise ValueError(f"--num-steps must be >= 1, got {args.num_steps}")
-    if (args.num_envs * args.num_steps) % args.num_minibatches:
-        raise ValueError(f"batch {args.num_envs}x{args.num_steps} is not divisible by {args.num_minibatches} minibatches")
-    if args.n_samples < 2:
-        raise ValueError(f"--n-samples must be >= 2 (CoV needs a spread), got {args.n_samples}")
-    if not 0 <= args.trunc_m < args.n_samples:
-        raise ValueError(f"--trunc-m must be in [0, n_samples), got {args.trunc_m} with n_samples {args.n_samples}")
-    if args.ode_steps < 1:
-        raise ValueError(f"--ode-steps must be >= 1, got {args.ode_steps}")
     if args.env not in envs.TASKS and args.env not in gym.registry:
         raise ValueError(f"unknown env {args.env!r}; valid: {', '.join(envs.TASKS)} or a Gymnasium id such as Pusher-v5")
+    for name in ("num_envs", "num_steps", "update_epochs", "num_minibatches", "ode_steps", "n_critics",
+                 "n_quantiles", "checkpoint_every", "eval_episodes", "total_timesteps"):
+        need(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("threads", "eval_every"):
+        need(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    for name in ("learning_rate", "clip_coef", "max_grad_norm", "vclip_delta", "huber_kappa"):
+        v = getattr(args, name)
+        need(math.isfinite(v) and v > 0, f"--{name.replace('_', '-')} must be a finite number > 0, got {v}")
+    for name in ("ent_coef", "cov_alpha"):
+        v = getattr(args, name)
+        need(math.isfinite(v) and v >= 0, f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    need(0 < args.gamma <= 1, f"--gamma must be in (0, 1], got {args.gamma}")
+    need(0 <= args.gae_lambda <= 1, f"--gae-lambda must be in [0, 1], got {args.gae_lambda}")
+    for name in ("actor_hidden", "critic_hidden"):
+        h = getattr(args, name)
+        need(len(h) > 0 and min(h) >= 1, f"--{name.replace('_', '-')} must be one or more widths >= 1, got {h}")
+    need((args.num_envs * args.num_steps) % args.num_minibatches == 0,
+         f"batch {args.num_envs}x{args.num_steps} is not divisible by {args.num_minibatches} minibatches")
+    need(args.total_timesteps >= args.num_envs * args.num_steps,
+         f"--total-timesteps {args.total_timesteps} is less than one batch of {args.num_envs}x{args.num_steps}")
+    need(args.n_samples >= 2, f"--n-samples must be >= 2 (CoV needs a spread), got {args.n_samples}")
+    need(0 <= args.trunc_m < args.n_samples,
+         f"--trunc-m must be in [0, n_samples), got {args.trunc_m} with n_samples {args.n_samples}")
     try:
         kw = json.loads(args.env_kwargs)
         assert isinstance(kw, dict)
     except Exception:
         raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
+    if args.track:
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            raise ValueError("--track needs wandb: pip install wandb")
+    if args.run_dir is not None:
+        check_writable(args.run_dir, "--run-dir")
+
+
+def bf16_is_faster(hidden, obs_dim, states=1024, n=10):
+    """A quick measured check (~0.2 s) of the return sampling in bf16 vs fp32 on this machine's CPU.
+
+    bf16 pays on CPUs with AMX or avx512_bf16 at wide fields and is slower elsewhere; CPUs also round
+    bf16 differently, so the choice is made (and reported) per machine rather than fixed."""
+    field = VelocityField(obs_dim, hidden)
+    obs, eps = torch.randn(states, obs_dim), torch.randn(states, n)
+    times = {}
+    with torch.inference_mode():
+        for dtype in (torch.float32, torch.bfloat16):
+            f = copy.deepcopy(field).to(dtype)
+            sample_returns(f, obs[:256], eps[:256])
+            t0 = time.perf_counter()
+            for _ in range(3):
+                sample_returns(f, obs, eps)
+            times[dtype] = time.perf_counter() - t0
+    return times[torch.bfloat16] < 0.9 * times[torch.float32], times[torch.float32] / times[torch.bfloat16]
+
+
+def cpu_name():
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+        import platform
+
+        return platform.processor() or platform.machine()
+
+
+class Diverged(RuntimeError):
+    pass
+
+
+def evaluate_policy(env, actor, obs_norm, act_low, act_high):
+    """Mean return of the deterministic policy (actor mean, frozen normaliser): one episode per env.
+
+    The paper's evaluation protocol. Its own env instance (own seeds, own generators) and no random
+    draws from torch, so training is unchanged by it."""
+    obs = env.reset()
+    ret = torch.zeros(env.num_envs, dtype=torch.float64)
+    done = torch.zeros(env.num_envs, dtype=torch.bool)
+    with torch.inference_mode():
+        while not done.all():
+            action = actor.mean(obs_norm(obs) if obs_norm is not None else obs)
+            obs, reward, terminated, truncated, _ = env.step(torch.clamp(action, act_low, act_high))
+            ret += torch.where(done, 0.0, reward.double().cpu())
+            done |= (terminated | truncated).cpu()
+    return ret.mean().item()
+
+
+def mean_last_tenth(points, global_step):
+    """The paper's metric: the mean over the points (step, value) in the last 10 % of training."""
+    last = [v for s, v in points if s >= 0.9 * global_step]
+    return float(np.mean(last)) if last else None
 
 
 # ----------------------------------------------------------------------------- training (Algorithm 1)
 
 def train(args, max_iterations=None, quiet=False, iter_times=None):
+    check_args(args)
     if args.threads:
         torch.set_num_threads(args.threads)
+        envs.MujocoVecEnv.num_threads = args.threads  # MuJoCo's batch threads too
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    ckpt = None
-    if args.resume:
-        ckpt = load_checkpoint(args.resume)
+    ckpt = load_checkpoint(args.resume) if args.resume else None
+    run_name = f"{args.env}__{args.exp_name}__{args.critic}__{args.seed}__{int(time.time())}"
+    run_dir = args.run_dir or (os.path.dirname(os.path.abspath(args.resume)) if ckpt else os.path.join("runs", run_name))
+    if holds_run(run_dir) and not (ckpt and os.path.samefile(run_dir, os.path.dirname(os.path.abspath(args.resume)))):
+        raise ValueError(f"{run_dir} already holds a run; continue it with --resume {os.path.join(run_dir, 'checkpoint.pt')} "
+                         f"or choose another --run-dir")
+    N, T = args.num_envs, args.num_steps
+    batch_size = N * T
+    minibatch_size = batch_size // args.num_minibatches
+    num_iterations = args.total_timesteps // batch_size
+    if ckpt is not None and ckpt["iteration"] >= num_iterations:
+        # A finished run: nothing ran, so nothing is rewritten.
+        path = os.path.join(run_dir, "summary.json")
+        if not quiet:
+            print(f"nothing to do: the run is at step {ckpt['global_step']} and --total-timesteps is {args.total_timesteps}")
+        return json.load(open(path)) if os.path.isfile(path) else {"global_step": ckpt["global_step"]}
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
 
-    env = envs.make(args.env, args.num_envs, seed=args.seed, device=str(device), **json.loads(args.env_kwargs))
+    env_kwargs = json.loads(args.env_kwargs)
+    env = envs.make(args.env, N, seed=args.seed, device=str(device), **env_kwargs)
+    eval_env = envs.make(args.env, args.eval_episodes, seed=args.seed + 10_000, device=str(device), **env_kwargs) \
+        if args.eval_every else None
     obs_dim, cobs_dim, act_dim = env.obs_dim, env.critic_obs_dim, env.act_dim
     act_low, act_high = env.action_low.to(device), env.action_high.to(device)
+    bf16, bf16_speedup = args.bf16 == "on", None
+    if args.critic == "flow" and args.bf16 == "auto":
+        bf16, bf16_speedup = (True, None) if device.type == "cuda" else bf16_is_faster(args.critic_hidden, cobs_dim)
 
     actor = Actor(obs_dim, act_dim, args.actor_hidden).to(device)
     critic = make_critic(cobs_dim, args).to(device)
+    critic.bf16 = bf16
     obs_norm, cobs_norm = Normalizer(obs_dim).to(device), Normalizer(cobs_dim).to(device)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5)
-    scaler = RewardScaler(args.num_envs, args.gamma, device)
-    global_step, iteration, history = 0, 0, []
+    # fused Adam: one kernel for all parameters, ~20 % of the update time at the cpu preset's small networks
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+    scaler = RewardScaler(N, args.gamma, device)
+    global_step, iteration, history, eval_history, wall_before = 0, 0, [], [], 0.0
     if ckpt is not None:
         actor.load_state_dict(ckpt["actor"])
         critic.load_state_dict(ckpt["critic"])
@@ -526,11 +685,13 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
         cobs_norm.load_state_dict(ckpt["cobs_norm"])
         actor_opt.load_state_dict(ckpt["actor_opt"])
         critic_opt.load_state_dict(ckpt["critic_opt"])
-        scaler.stats.load_state_dict(ckpt["reward_stats"])
-        global_step, iteration, history = ckpt["global_step"], ckpt["iteration"], [tuple(h) for h in ckpt["history"]]
+        scaler.load_state_dict(ckpt["reward_scaler"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        global_step, iteration, wall_before = ckpt["global_step"], ckpt["iteration"], ckpt["wall_s"]
+        history, eval_history = [tuple(h) for h in ckpt["history"]], [tuple(h) for h in ckpt["eval_history"]]
+    if max_iterations is not None:
+        num_iterations = min(num_iterations, iteration + max_iterations)
 
-    run_name = f"{args.env}__{args.exp_name}__{args.critic}__{args.seed}__{int(time.time())}"
-    run_dir = args.run_dir = args.run_dir or os.path.join("runs", run_name)  # saved: --resume continues here
     os.makedirs(run_dir, exist_ok=True)
     from torch.utils.tensorboard import SummaryWriter
 
@@ -540,13 +701,13 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
         import wandb
 
         wandb.init(project=args.wandb_project, config=vars(args), name=run_name, sync_tensorboard=True)
-
-    N, T = args.num_envs, args.num_steps
-    batch_size = N * T
-    minibatch_size = batch_size // args.num_minibatches
-    num_iterations = args.total_timesteps // batch_size
-    if max_iterations is not None:
-        num_iterations = min(num_iterations, iteration + max_iterations)
+    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
+    if not quiet:
+        sampling = "" if args.critic != "flow" else f", sampling in {'bf16' if bf16 else 'fp32'}" + (
+            f" (bf16 {bf16_speedup:.2f}x fp32 here)" if bf16_speedup else "")
+        print(f"{args.env}, critic {args.critic}, preset {args.preset}, seed {args.seed}, {device}{sampling}: "
+              f"{num_iterations - iteration} iterations of {N}x{T} to step {num_iterations * batch_size}\n"
+              f"run folder: {run_dir}   stop with Ctrl-C, resume with: python flowcritic.py --resume {ckpt_path}", flush=True)
 
     obs_buf = torch.zeros(T, N, obs_dim, device=device)
     cobs_buf = torch.zeros(T, N, cobs_dim, device=device)
@@ -556,155 +717,212 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
     term_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
     done_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
 
-    def save(path_ckpt):
-        save_checkpoint(path_ckpt, {
-            "actor": actor.state_dict(), "critic": critic.state_dict(), "obs_norm": obs_norm.state_dict(),
-            "cobs_norm": cobs_norm.state_dict(), "actor_opt": actor_opt.state_dict(),
-            "critic_opt": critic_opt.state_dict(), "reward_stats": scaler.stats.state_dict(),
-            "args": asdict(args), "global_step": global_step, "iteration": iteration, "history": history,
+    def save():
+        save_checkpoint(ckpt_path, {
+            "format": CHECKPOINT_FORMAT, "actor": actor.state_dict(), "critic": critic.state_dict(),
+            "obs_norm": obs_norm.state_dict(), "cobs_norm": cobs_norm.state_dict(),
+            "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
+            "reward_scaler": scaler.state_dict(), "torch_rng": torch.get_rng_state(), "args": asdict(args),
+            "global_step": global_step, "iteration": iteration, "history": history, "eval_history": eval_history,
+            "wall_s": wall_before + time.time() - start_time,
         })
         meta = {"format": "flowcritic-policy/1", "env": args.env, "critic": args.critic, "obs_dim": obs_dim,
                 "act_dim": act_dim, "action_low": act_low.tolist(), "action_high": act_high.tolist(),
                 "global_step": global_step, **env.export_metadata()}
         export_policy(os.path.join(run_dir, "policy.pt"), actor, obs_norm, meta)
 
+    def run_eval():
+        t0 = time.time()
+        ret = evaluate_policy(eval_env, actor, obs_norm if args.norm_obs else None, act_low, act_high)
+        eval_history.append((global_step, ret))
+        writer.add_scalar("eval/episodic_return", ret, global_step)
+        return ret, time.time() - t0
+
+    # Ctrl-C / SIGTERM (a scheduler's stop) end the current iteration, write a checkpoint and exit.
+    stop = []
+    def on_signal(signum, frame):
+        stop.append(signum)
+    handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} \
+        if threading_is_main() else {}
+
     next_obs, next_cobs = env.reset(), env.critic_obs()
     start_time, start_step = time.time(), global_step
-    while iteration < num_iterations:
-        iteration += 1
-        t_collect = time.time()
-        ep_returns, ep_lengths, unstable, reward_terms = [], [], 0, {}
-        # -- 1. collect N_e x T transitions with the current policy (Algorithm 1, line 3)
-        final_cobs, trunc_idx = [], []
-        with torch.inference_mode():
-            for step in range(T):
-                obs_buf[step], cobs_buf[step] = next_obs, next_cobs
-                dist = actor.dist(obs_norm(next_obs) if args.norm_obs else next_obs)
-                action = dist.sample()
-                act_buf[step], logp_buf[step] = action, dist.log_prob(action).sum(-1)
-                next_obs, reward, terminated, truncated, info = env.step(torch.clamp(action, act_low, act_high))
-                next_cobs = env.critic_obs()
-                done = terminated | truncated
-                rew_buf[step] = scaler(reward, done) if args.scale_rewards else reward
-                term_buf[step], done_buf[step] = terminated, done
-                tr = torch.nonzero(truncated & ~terminated).squeeze(-1)
-                if tr.numel():
-                    trunc_idx.append(step * N + tr)
-                    final_cobs.append(info["final_critic_obs"][tr])
-                unstable += info.get("unstable", 0)
-                if len(info["episode_return"]):
-                    ep_returns += info["episode_return"].tolist()
-                    ep_lengths += info["episode_length"].tolist()
-                for k, v in info.get("reward_terms", {}).items():  # per-step batch means, for logging
-                    reward_terms[k] = reward_terms.get(k, 0.0) + v / T
-                global_step += N
-        t_learn = time.time()
+    if eval_env is not None and global_step == 0:
+        run_eval()
+    try:
+        while iteration < num_iterations and not stop:
+            iteration += 1
+            if args.anneal_lr:
+                for opt in (actor_opt, critic_opt):
+                    opt.param_groups[0]["lr"] = args.learning_rate * (1 - (iteration - 1) / (args.total_timesteps // batch_size))
+            t_collect = time.time()
+            ep_returns, ep_lengths, unstable, reward_terms = [], [], 0, {}
+            # -- 1. collect N_e x T transitions with the current policy (Algorithm 1, line 3)
+            final_cobs, trunc_idx = [], []
+            with torch.inference_mode():
+                for step in range(T):
+                    obs_buf[step], cobs_buf[step] = next_obs, next_cobs
+                    dist = actor.dist(obs_norm(next_obs) if args.norm_obs else next_obs)
+                    action = dist.sample()
+                    if not torch.isfinite(action).all():
+                        raise Diverged(f"iteration {iteration}: non-finite actions (policy mean or std)")
+                    act_buf[step], logp_buf[step] = action, dist.log_prob(action).sum(-1)
+                    next_obs, reward, terminated, truncated, info = env.step(torch.clamp(action, act_low, act_high))
+                    next_cobs = env.critic_obs()
+                    done = terminated | truncated
+                    rew_buf[step] = scaler(reward, done) if args.scale_rewards else reward
+                    term_buf[step], done_buf[step] = terminated, done
+                    tr = torch.nonzero(truncated & ~terminated).squeeze(-1)
+                    if tr.numel():
+                        trunc_idx.append(step * N + tr)
+                        final_cobs.append(info["final_critic_obs"][tr])
+                    unstable += info.get("unstable", 0)
+                    if len(info["episode_return"]):
+                        ep_returns += info["episode_return"].tolist()
+                        ep_lengths += info["episode_length"].tolist()
+                    for k, v in info.get("reward_terms", {}).items():  # per-step batch means, for logging
+                        reward_terms[k] = reward_terms.get(k, 0.0) + v / T
+                    global_step += N
+            t_learn = time.time()
 
-        # -- 2. value samples of every state of the iteration in one batched pass (lines 5-8):
-        # s_0..s_{T-1}, the bootstrap state s_T, and the true final states of truncated episodes.
-        nrm = (lambda x: cobs_norm(x)) if args.norm_obs else (lambda x: x)
-        trunc_idx = torch.cat(trunc_idx) if trunc_idx else torch.zeros(0, dtype=torch.long, device=device)
-        states = torch.cat([cobs_buf.reshape(-1, cobs_dim), next_cobs] + final_cobs)
-        value, boot, kappa = critic.evaluate(nrm(states))
-        values, next_values = split_bootstrap(value, T, N, trunc_idx)
-        boots, next_boots = split_bootstrap(boot, T, N, trunc_idx)
+            # -- 2. value samples of every state of the iteration in one batched pass (lines 5-8):
+            # s_0..s_{T-1}, the bootstrap state s_T, and the true final states of truncated episodes.
+            nrm = (lambda x: cobs_norm(x)) if args.norm_obs else (lambda x: x)
+            trunc_idx = torch.cat(trunc_idx) if trunc_idx else torch.zeros(0, dtype=torch.long, device=device)
+            states = torch.cat([cobs_buf.reshape(-1, cobs_dim), next_cobs] + final_cobs)
+            value, boot, kappa = critic.evaluate(nrm(states))
+            values, next_values = split_bootstrap(value, T, N, trunc_idx)
+            boots, next_boots = split_bootstrap(boot, T, N, trunc_idx)
 
-        # -- 3. advantages on V_trunc (Eq. 23-24) and the distributional return target z_hat (Eq. 15)
-        advantages = gae(rew_buf, values, next_values, term_buf, done_buf, args.gamma, args.gae_lambda)
-        targets = gae(rew_buf, boots, next_boots, term_buf, done_buf, args.gamma, args.gae_lambda) + boots
-        returns = advantages + values
-        # -- 4. CoV weights over the whole batch (Eq. 25-26); baselines and alpha = 0 use w = 1
-        if kappa is not None and args.cov_alpha > 0:
-            weights = cov_weights(kappa[:batch_size], args.cov_alpha)
-        else:
-            weights = torch.ones(batch_size, device=device)
+            # -- 3. advantages on V_trunc (Eq. 23-24) and the distributional return target z_hat (Eq. 15)
+            advantages = gae(rew_buf, values, next_values, term_buf, done_buf, args.gamma, args.gae_lambda)
+            targets = gae(rew_buf, boots, next_boots, term_buf, done_buf, args.gamma, args.gae_lambda) + boots
+            returns = advantages + values
+            # -- 4. CoV weights over the whole batch (Eq. 25-26); baselines and alpha = 0 use w = 1
+            if kappa is not None and args.cov_alpha > 0:
+                weights = cov_weights(kappa[:batch_size], args.cov_alpha)  # s_0..s_{T-1} only, in buffer order
+            else:
+                weights = torch.ones(batch_size, device=device)
 
-        # -- 5. K epochs of minibatch updates of the critic and the weighted PPO objective (lines 9-14)
-        b_obs = obs_norm(obs_buf.reshape(-1, obs_dim)) if args.norm_obs else obs_buf.reshape(-1, obs_dim)
-        b_cobs = nrm(cobs_buf.reshape(-1, cobs_dim))
-        b_act, b_logp = act_buf.reshape(-1, act_dim), logp_buf.reshape(-1)
-        b_adv, b_tgt = advantages.reshape(-1), targets.reshape(batch_size, -1)
-        critic.begin_update()
-        clipfracs = []
-        for epoch in range(args.update_epochs):
-            perm = torch.randperm(batch_size, device=device)
-            for start in range(0, batch_size, minibatch_size):
-                mb = perm[start : start + minibatch_size]
-                v_loss = critic.loss(b_cobs[mb], b_tgt[mb])
-                critic_opt.zero_grad(set_to_none=True)
-                v_loss.backward()
-                nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
-                critic_opt.step()
+            # -- 5. K epochs of minibatch updates of the critic and the weighted PPO objective (lines 9-14)
+            b_obs = obs_norm(obs_buf.reshape(-1, obs_dim)) if args.norm_obs else obs_buf.reshape(-1, obs_dim)
+            b_cobs = nrm(cobs_buf.reshape(-1, cobs_dim))
+            b_act, b_logp = act_buf.reshape(-1, act_dim), logp_buf.reshape(-1)
+            b_adv, b_tgt = advantages.reshape(-1), targets.reshape(batch_size, -1)
+            critic.begin_update()
+            clipfracs = []
+            for epoch in range(args.update_epochs):
+                perm = torch.randperm(batch_size, device=device)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = perm[start : start + minibatch_size]
+                    v_loss = critic.loss(b_cobs[mb], b_tgt[mb])
+                    critic_opt.zero_grad(set_to_none=True)
+                    v_loss.backward()
+                    nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
+                    critic_opt.step()
 
-                dist = actor.dist(b_obs[mb])
-                newlogp = dist.log_prob(b_act[mb]).sum(-1)
-                logratio = newlogp - b_logp[mb]
-                mb_adv = b_adv[mb]
-                if args.norm_adv:
-                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
-                entropy = dist.entropy().sum(-1).mean()
-                actor_opt.zero_grad(set_to_none=True)
-                (pg_loss - args.ent_coef * entropy).backward()
-                nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
-                actor_opt.step()
-                with torch.no_grad():
-                    approx_kl = ((logratio.exp() - 1) - logratio).mean()
-                    clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean())
+                    dist = actor.dist(b_obs[mb])
+                    newlogp = dist.log_prob(b_act[mb]).sum(-1)
+                    logratio = newlogp - b_logp[mb]
+                    mb_adv = b_adv[mb]
+                    if args.norm_adv:
+                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                    pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
+                    entropy = dist.entropy().sum(-1).mean()
+                    actor_opt.zero_grad(set_to_none=True)
+                    (pg_loss - args.ent_coef * entropy).backward()
+                    nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+                    actor_opt.step()
+                    with torch.no_grad():
+                        approx_kl = ((logratio.exp() - 1) - logratio).mean()
+                        clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean())
+            for name, x in (("value loss", v_loss), ("policy loss", pg_loss), ("actor parameters", actor.parameters()),
+                            ("critic parameters", critic.parameters())):
+                if not all(torch.isfinite(p).all() for p in ([x] if torch.is_tensor(x) else x)):
+                    raise Diverged(f"iteration {iteration}: non-finite {name}")
 
-        # The normalisers move only between iterations: rollout, values and update see the same stats.
-        if args.norm_obs:
-            obs_norm.update(obs_buf)
-            cobs_norm.update(cobs_buf)
+            # The normalisers move only between iterations: rollout, values and update see the same stats.
+            if args.norm_obs:
+                obs_norm.update(obs_buf)
+                cobs_norm.update(cobs_buf)
 
-        # -- 6. logging, checkpoints
-        now = time.time()
-        if iter_times is not None:
-            iter_times.append(now - t_collect)
-        sps = int((global_step - start_step) / (now - start_time))
-        var_y = returns.var()
-        explained_var = (1 - (returns - values).var() / var_y).item() if var_y > 0 else float("nan")
-        mean_ret = float(np.mean(ep_returns)) if ep_returns else float("nan")
-        if ep_returns:
-            history.append((global_step, mean_ret, len(ep_returns)))
-        scalars = {
-            "charts/episodic_return": mean_ret, "charts/SPS": sps, "charts/learning_rate": args.learning_rate,
-            "charts/value_mean": values.mean().item(), "charts/weight_min": weights.min().item(),
-            "charts/weight_max": weights.max().item(),
-            "charts/cov_mean": kappa[:batch_size].mean().item() if kappa is not None else float("nan"),
-            "charts/collect_time": t_learn - t_collect, "charts/learn_time": now - t_learn,
-            "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
-            "losses/entropy": entropy.item(), "losses/approx_kl": approx_kl.item(),
-            "losses/clipfrac": torch.stack(clipfracs).mean().item(), "losses/explained_variance": explained_var,
-            "charts/unstable_resets": unstable,
-            "charts/episodic_length": float(np.mean(ep_lengths)) if ep_lengths else float("nan"),
-            **{f"rewards/{k}": v for k, v in reward_terms.items()},
-        }
-        if args.critic == "flow":
-            scalars["losses/flow_loss"] = v_loss.item()
-        for k, v in scalars.items():
-            if not (isinstance(v, float) and math.isnan(v)):
-                writer.add_scalar(k, v, global_step)
-        if not quiet:
-            eta = (num_iterations - iteration) * batch_size / max(sps, 1)
-            print(f"iter {iteration}/{num_iterations} step {global_step} return {mean_ret:.1f} SPS {sps} "
-                  f"(collect {t_learn - t_collect:.2f}s learn {now - t_learn:.2f}s) "
-                  f"v_loss {scalars['losses/value_loss']:.4f} cov {scalars['charts/cov_mean']:.3f} ETA {eta / 60:.1f} min", flush=True)
-        if iteration % args.checkpoint_every == 0 or iteration == num_iterations:
-            save(os.path.join(run_dir, "checkpoint.pt"))
+            # -- 6. evaluation, logging, checkpoints
+            eval_ret, t_eval = None, 0.0
+            if eval_env is not None and (global_step // args.eval_every > (global_step - batch_size) // args.eval_every
+                                         or iteration == num_iterations):
+                eval_ret, t_eval = run_eval()
+            now = time.time()
+            if iter_times is not None:
+                iter_times.append(now - t_collect - t_eval)
+            sps = int((global_step - start_step) / (now - start_time))
+            var_y = returns.var()
+            explained_var = (1 - (returns - values).var() / var_y).item() if var_y > 0 else float("nan")
+            mean_ret = float(np.mean(ep_returns)) if ep_returns else float("nan")
+            if ep_returns:
+                history.append((global_step, mean_ret, len(ep_returns)))
+            scalars = {
+                "charts/episodic_return": mean_ret, "charts/SPS": sps,
+                "charts/learning_rate": actor_opt.param_groups[0]["lr"],
+                "charts/value_mean": values.mean().item(), "charts/weight_min": weights.min().item(),
+                "charts/weight_max": weights.max().item(),
+                "charts/cov_mean": kappa[:batch_size].mean().item() if kappa is not None else float("nan"),
+                "charts/collect_time": t_learn - t_collect, "charts/learn_time": now - t_learn - t_eval,
+                "charts/eval_time": t_eval,
+                "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
+                "losses/entropy": entropy.item(), "losses/approx_kl": approx_kl.item(),
+                "losses/clipfrac": torch.stack(clipfracs).mean().item(), "losses/explained_variance": explained_var,
+                "charts/unstable_resets": unstable,
+                "charts/episodic_length": float(np.mean(ep_lengths)) if ep_lengths else float("nan"),
+                **{f"rewards/{k}": v for k, v in reward_terms.items()},
+            }
+            if args.critic == "flow":
+                scalars["losses/flow_loss"] = v_loss.item()
+            for k, v in scalars.items():
+                if not (isinstance(v, float) and math.isnan(v)):
+                    writer.add_scalar(k, v, global_step)
+            if not quiet:
+                eta = (num_iterations - iteration) * batch_size / max(sps, 1)
+                ret_s = f"{mean_ret:.1f}" if ep_returns else "-"
+                ev = f" eval {eval_ret:.1f} ({t_eval:.1f}s)" if eval_ret is not None else ""
+                print(f"iter {iteration}/{num_iterations} step {global_step} return {ret_s}{ev} SPS {sps} "
+                      f"(collect {t_learn - t_collect:.2f}s learn {now - t_learn - t_eval:.2f}s) "
+                      f"v_loss {scalars['losses/value_loss']:.4f} cov {scalars['charts/cov_mean']:.3f} "
+                      f"ETA {eta / 60:.1f} min", flush=True)
+            if iteration % args.checkpoint_every == 0 or iteration == num_iterations or stop:
+                save()
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        writer.close()
+        env.close()
+        if eval_env is not None:
+            eval_env.close()
 
-    # The paper's metric: mean episodic return over the last 10% of training.
+    wall = wall_before + time.time() - start_time  # over every session of the run
+    summary = {"env": args.env, "critic": args.critic, "seed": args.seed, "preset": args.preset,
+               "global_step": global_step, "eval_return": mean_last_tenth(eval_history, global_step),
+               "episodic_return": None, "sps": int(global_step / wall), "wall_s": round(wall, 1), "bf16": bf16 if args.critic == "flow" else None,
+               "cpu": cpu_name(), "run_dir": run_dir, "eval_curve": eval_history}
+    # Training episodes: the mean episodic return over the last 10 %, weighted by episode count.
     last = [(r, n) for s, r, n in history if s >= 0.9 * global_step]
-    final_ret = float(np.average([r for r, _ in last], weights=[n for _, n in last])) if last else float("nan")
-    summary = {"env": args.env, "critic": args.critic, "seed": args.seed, "global_step": global_step,
-               "episodic_return": final_ret, "sps": int((global_step - start_step) / (time.time() - start_time)),
-               "wall_s": round(time.time() - start_time, 1), "run_dir": run_dir}
-    summary = {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in summary.items()}
+    if last:
+        summary["episodic_return"] = float(np.average([r for r, _ in last], weights=[n for _, n in last]))
+    if stop:
+        name = signal.Signals(stop[0]).name
+        if not quiet and os.path.isfile(ckpt_path):
+            print(f"stopped by {name} at step {global_step}; checkpoint written; resume with: "
+                  f"python flowcritic.py --resume {ckpt_path}", flush=True)
+        summary["stopped_by"] = name
+        return summary  # a stopped run has no summary.json: the run is not finished
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f)
-    writer.close()
-    env.close()
     return summary
+
+
+def threading_is_main():
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 # ----------------------------------------------------------------------------- benchmark
@@ -777,26 +995,56 @@ def benchmark(args):
     print(f"flow / mse iteration time: {times['flow'] / times['mse']:.2f}x")
 
 
-def main():
+def cli(cls, argv, default):
+    """tyro's parser, with its errors as one line (`error: ...`) instead of a box of help text."""
+    import contextlib
+    import io
     import tyro
 
-    args = tyro.cli(Args)
+    err = io.StringIO()
     try:
-        if args.resume:
-            ckpt = load_checkpoint(args.resume)
-            total = args.total_timesteps if "--total-timesteps" in " ".join(sys.argv) else None
-            args = Args(**{**ckpt["args"], "resume": args.resume, "bench": args.bench})
-            args.actor_hidden, args.critic_hidden = tuple(args.actor_hidden), tuple(args.critic_hidden)
-            if total:
-                args.total_timesteps = total
-        check_args(args)
-    except ValueError as e:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(cls, args=argv, default=default)
+    except SystemExit as e:
+        if e.code in (0, None):
+            raise
+        lines = [l.strip(" │╭╮╰╯─") for l in err.getvalue().splitlines()]
+        raise ValueError(next((l for l in lines[1:] if l), "bad command line"))
+
+
+def parse_args(argv):
+    """Command line -> Args. Defaults come from --preset; with --resume, from the run it continues,
+    of which only the run-time settings (RUNTIME_FIELDS) may change."""
+    preset = argv[argv.index("--preset") + 1] if "--preset" in argv[:-1] else Args.preset
+    if preset not in PRESETS:
+        raise ValueError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+    args = cli(Args, argv, replace(Args(), preset=preset, **PRESETS[preset]))
+    if args.resume:
+        ckpt = load_checkpoint(args.resume)
+        known = {f for f in Args.__dataclass_fields__}
+        saved = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["args"].items() if k in known})
+        saved = replace(saved, run_dir=None, resume=args.resume, bench=False)
+        args = cli(Args, argv, saved)  # flags not given keep the run's values
+        for k in known - RUNTIME_FIELDS:
+            if getattr(args, k) != getattr(saved, k):
+                raise ValueError(f"--resume continues a run as it was: --{k.replace('_', '-')} is "
+                                 f"{getattr(saved, k)!r} in that run (got {getattr(args, k)!r}); start a new run instead")
+    check_args(args)
+    return args
+
+
+def main():
+    try:
+        args = parse_args(sys.argv[1:])
+        if args.bench:
+            benchmark(args)
+            return
+        summary = train(args)
+    except (ValueError, Diverged) as e:
         sys.exit(f"error: {e}")
-    if args.bench:
-        benchmark(args)
-        return
-    summary = train(args)
     print(json.dumps(summary))
+    if "stopped_by" in summary:
+        sys.exit(128 + signal.Signals[summary["stopped_by"]].value)
 
 
 if __name__ == "__main__":

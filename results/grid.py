@@ -1,0 +1,281 @@
+"""The results grid: FlowCritic vs the baselines at the cpu preset, the ablations, Table I at 1M steps.
+
+    python results/grid.py --jobs 2        # run what is missing (resumable), then rebuild the report
+    python results/grid.py --report        # only rebuild figures and the README table from the CSVs
+
+A finished run is one row of results/runs.csv (its evaluations go to results/curves.csv) and is never
+run again; an interrupted run resumes from its checkpoint in runs/grid/. Each run is one
+`flowcritic.py` process with --threads 1 (two OpenMP threads per process collapse small matmuls
+when the cores are shared). The report (figures, README table) is rebuilt from the CSVs alone.
+"""
+import argparse
+import csv
+import fcntl
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant", "Humanoid")
+RUN_COLUMNS = ("env", "critic", "variant", "seed", "steps", "eval_return", "train_return", "wall_s", "sps",
+               "commit", "cpu", "bf16")
+CURVE_COLUMNS = ("env", "critic", "variant", "seed", "step", "eval_return")
+# variant -> extra flowcritic.py flags; "cpu" is the preset itself.
+VARIANTS = {
+    "cpu": [],
+    "no_cov_weight": ["--cov-alpha", "0"],
+    "no_vclip": ["--no-vclip"],
+    "no_truncation": ["--trunc-m", "0"],
+    "table1": ["--preset", "paper"],
+}
+ABLATION_TASK = "Hopper"
+
+
+def grid(tasks, seeds_main, seeds_base):
+    """(env, critic, variant, seed) in the order they run: flow and mse on every task and seed first."""
+    jobs = [(t, c, "cpu", s) for s in seeds_main for t in tasks for c in ("flow", "mse")]
+    jobs += [(t, c, "cpu", s) for s in seeds_base for t in tasks for c in ("avc", "cve", "qd")]
+    if ABLATION_TASK in tasks:
+        jobs += [(ABLATION_TASK, "flow", v, s) for s in seeds_base for v in ("no_cov_weight", "no_vclip", "no_truncation")]
+    jobs += [(t, c, "table1", s) for s in seeds_base for t in tasks[:2] for c in ("flow", "mse")]
+    return jobs
+
+
+def read_csv(path):
+    if not os.path.isfile(path):
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def append_csv(path, columns, rows):
+    new = not os.path.isfile(path)
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, columns)
+        if new:
+            w.writeheader()
+        w.writerows(rows)
+
+
+def key(row):
+    return row["env"], row["critic"], row["variant"], int(row["seed"])
+
+
+def commit():
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+
+
+def command(job, run_dir, steps, extra):
+    env, critic, variant, seed = job
+    fc = [sys.executable, os.path.join(ROOT, "flowcritic.py")]
+    ckpt = os.path.join(run_dir, "checkpoint.pt")
+    if os.path.isfile(ckpt):  # interrupted: continue where it stopped
+        return fc + ["--resume", ckpt, "--total-timesteps", str(steps), "--threads", "1"]
+    return fc + ["--env", env, "--critic", critic, "--seed", str(seed), *VARIANTS[variant],
+                 "--total-timesteps", str(steps), "--threads", "1", "--checkpoint-every", "10",
+                 "--exp-name", variant, "--run-dir", run_dir, *extra]
+
+
+def record(job, run_dir, out):
+    """A finished run -> one row of runs.csv and its evaluation points in curves.csv."""
+    s = json.load(open(os.path.join(run_dir, "summary.json")))
+    env, critic, variant, seed = job
+    row = dict(env=env, critic=critic, variant=variant, seed=seed, steps=s["global_step"],
+               eval_return=s["eval_return"], train_return=s["episodic_return"], wall_s=s["wall_s"], sps=s["sps"],
+               commit=commit(), cpu=s["cpu"], bf16=s["bf16"])
+    append_csv(os.path.join(out, "curves.csv"), CURVE_COLUMNS,
+               [dict(env=env, critic=critic, variant=variant, seed=seed, step=st, eval_return=r) for st, r in s["eval_curve"]])
+    append_csv(os.path.join(out, "runs.csv"), RUN_COLUMNS, [row])  # last: a row means the run is complete
+    return row
+
+
+def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
+    done = {key(r) for r in read_csv(os.path.join(out, "runs.csv"))}
+    todo = [j for j in jobs if j not in done]
+    print(f"{len(jobs) - len(todo)} of {len(jobs)} runs done; {len(todo)} to run, {n_jobs} at a time", flush=True)
+    running = {}
+    while todo or running:
+        while todo and len(running) < n_jobs:
+            job = todo.pop(0)
+            run_dir = os.path.join(runs_dir, job[2], f"{job[0]}_{job[1]}_s{job[3]}")
+            if os.path.isfile(os.path.join(run_dir, "summary.json")) and not os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+                raise SystemExit(f"error: {run_dir} has a summary but no checkpoint; remove it or record it by hand")
+            os.makedirs(run_dir, exist_ok=True)
+            log = open(os.path.join(run_dir, "stdout.log"), "a")
+            cmd = command(job, run_dir, steps, extra)
+            print(f"start {' '.join(map(str, job))}: {' '.join(cmd[1:])}", flush=True)
+            running[job] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT), run_dir, log, time.time())
+        time.sleep(0.5)
+        for job, (p, run_dir, log, t0) in list(running.items()):
+            if p.poll() is None:
+                continue
+            log.close()
+            del running[job]
+            if p.returncode == 0 and os.path.isfile(os.path.join(run_dir, "summary.json")):
+                row = record(job, run_dir, out)
+                print(f"done  {' '.join(map(str, job))}: eval {row['eval_return']} train {row['train_return']} "
+                      f"in {time.time() - t0:.0f}s", flush=True)
+            else:
+                print(f"FAILED {' '.join(map(str, job))} (exit {p.returncode}), see {run_dir}/stdout.log", flush=True)
+
+
+# ----------------------------------------------------------------------------- report
+
+def bootstrap_diff(a, b, n=10_000, seed=0):
+    """Mean(a) - mean(b) and its 95 % percentile bootstrap interval, resampling seeds within each group."""
+    rng = np.random.default_rng(seed)
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = rng.choice(a, (n, len(a))).mean(1) - rng.choice(b, (n, len(b))).mean(1)
+    return a.mean() - b.mean(), np.percentile(d, 2.5), np.percentile(d, 97.5)
+
+
+def table(rows, tasks=TASKS, critics=("flow", "mse", "avc", "cve", "qd")):
+    """Table III layout: mean +- std of eval_return over seeds (n), best mean per task in bold, and
+    flow - mse with a 95 % bootstrap interval and the verdict it supports."""
+    res = {}
+    for r in rows:
+        if r["variant"] == "cpu" and r["eval_return"] not in ("", "None"):
+            res.setdefault((r["env"], r["critic"]), []).append(float(r["eval_return"]))
+    lines = ["| task | " + " | ".join({"flow": "FlowCritic", "mse": "PPO", "avc": "PPO_AVC", "cve": "PPO_CVE",
+                                      "qd": "PPO_QD"}[c] for c in critics) + " | FlowCritic − PPO (95 % CI) |",
+             "|---" * (len(critics) + 2) + "|"]
+    for t in tasks:
+        means = {c: np.mean(res[(t, c)]) for c in critics if (t, c) in res}
+        if not means:
+            continue
+        best = max(means, key=means.get)
+        cells = []
+        for c in critics:
+            v = res.get((t, c))
+            if not v:
+                cells.append("–")
+                continue
+            cell = f"{np.mean(v):.0f} ± {np.std(v):.0f} ({len(v)})"
+            cells.append(f"**{cell}**" if c == best and len(means) > 1 else cell)
+        if len(res.get((t, "flow"), [])) >= 2 and len(res.get((t, "mse"), [])) >= 2:
+            d, lo, hi = bootstrap_diff(res[(t, "flow")], res[(t, "mse")])
+            verdict = "wins" if lo > 0 else "loses" if hi < 0 else "tie"
+            cells.append(f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}]: {verdict}")
+        else:
+            cells.append("–")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_curves(curves, path, tasks=TASKS):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t in tasks if any(r["env"] == t and r["variant"] == "cpu" for r in curves)]
+    if not tasks:
+        return False
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.2), squeeze=False)
+    names = {"flow": "FlowCritic", "mse": "PPO", "avc": "PPO_AVC", "cve": "PPO_CVE", "qd": "PPO_QD"}
+    for ax, t in zip(axes[0], tasks):
+        for c in names:
+            by_seed = {}
+            for r in curves:
+                if r["env"] == t and r["critic"] == c and r["variant"] == "cpu":
+                    by_seed.setdefault(r["seed"], {})[int(r["step"])] = float(r["eval_return"])
+            if not by_seed:
+                continue
+            steps = sorted(set.intersection(*(set(v) for v in by_seed.values())))
+            y = np.array([[v[s] for s in steps] for v in by_seed.values()])
+            x = np.array(steps) / 1e6
+            ax.plot(x, y.mean(0), label=f"{names[c]} ({len(by_seed)})", lw=1.5 if c == "flow" else 1)
+            ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.2)
+        ax.set_title(t)
+        ax.set_xlabel("env steps (M)")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("evaluation return")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def plot_ablations(rows, path, task=ABLATION_TASK):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    order = [("cpu", "flow", "FlowCritic"), ("no_cov_weight", "flow", "w/o CoV weight"),
+             ("no_vclip", "flow", "w/o velocity clip"), ("no_truncation", "flow", "w/o truncation"), ("cpu", "mse", "PPO")]
+    vals = [[float(r["eval_return"]) for r in rows if r["env"] == task and r["variant"] == v and r["critic"] == c
+             and int(r["seed"]) <= 3 and r["eval_return"] not in ("", "None")] for v, c, _ in order]
+    if sum(map(len, vals[1:4])) == 0:
+        return False
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    ax.bar(range(len(order)), [np.mean(v) if v else 0 for v in vals], yerr=[np.std(v) if v else 0 for v in vals],
+           capsize=4, color=["C0", "C1", "C2", "C3", "C7"])
+    for i, v in enumerate(vals):
+        ax.scatter([i] * len(v), v, color="k", s=8, zorder=3)
+    ax.set_xticks(range(len(order)), [o[2] for o in order], fontsize=8)
+    ax.set_ylabel(f"{task} evaluation return")
+    ax.set_title(f"Ablations, {task}, seeds 1-3, 1M steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def report(out, readme):
+    rows, curves = read_csv(os.path.join(out, "runs.csv")), read_csv(os.path.join(out, "curves.csv"))
+    md = table(rows)
+    plot_curves(curves, os.path.join(out, "curves.png"))
+    plot_ablations(rows, os.path.join(out, "ablations.png"))
+    t1 = [r for r in rows if r["variant"] == "table1"]
+    if t1:
+        md += "\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(t1 and [
+            dict(r, variant="cpu") for r in t1], tasks=TASKS[:2], critics=("flow", "mse"))
+    if readme and os.path.isfile(readme):
+        text = open(readme).read()
+        begin, end = "<!-- results-table:begin -->", "<!-- results-table:end -->"
+        if begin in text and end in text:
+            a, b = text.index(begin) + len(begin), text.index(end)
+            with open(readme, "w") as f:
+                f.write(text[:a] + "\n" + md + "\n" + text[b:])
+    print(md)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--jobs", type=int, default=2, help="runs at a time (each on one thread)")
+    p.add_argument("--report", action="store_true", help="only rebuild the figures and the README table")
+    p.add_argument("--out", default=os.path.join(ROOT, "results"), help="folder of runs.csv, curves.csv, figures")
+    p.add_argument("--runs-dir", default=os.path.join(ROOT, "runs", "grid"), help="run folders (checkpoints)")
+    p.add_argument("--readme", default=os.path.join(ROOT, "README.md"), help="README whose table is rebuilt ('' = none)")
+    p.add_argument("--steps", type=int, default=1_000_000, help="env steps per run")
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    p.add_argument("--seeds", type=int, default=5, help="seeds of flow and mse (the baselines get min(3, this))")
+    p.add_argument("--extra", default="", help="extra flowcritic.py flags for new runs (e.g. for a quick test)")
+    a = p.parse_args()
+    if a.jobs < 1 or a.steps < 1 or a.seeds < 1:
+        sys.exit("error: --jobs, --steps and --seeds must be >= 1")
+    if not os.path.isdir(a.out) or not os.access(a.out, os.W_OK):
+        sys.exit(f"error: --out {a.out} is not a writable folder")
+    if not a.report:
+        lock = open(os.path.join(a.out, ".grid.lock"), "w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # one driver per results folder
+        except OSError:
+            sys.exit(f"error: another grid.py is running on {a.out}")
+        jobs = grid(tuple(a.tasks), range(1, a.seeds + 1), range(1, min(3, a.seeds) + 1))
+        run_grid(jobs, a.out, a.runs_dir, a.steps, a.extra.split(), a.jobs)
+    report(a.out, a.readme)
+
+
+if __name__ == "__main__":
+    main()
