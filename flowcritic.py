@@ -890,6 +890,9 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                       f"ETA {eta / 60:.1f} min", flush=True)
             if iteration % args.checkpoint_every == 0 or iteration == num_iterations or stop:
                 save()
+    except Diverged as e:
+        kept = f"the last good checkpoint is kept: {ckpt_path}" if os.path.isfile(ckpt_path) else "no checkpoint was written"
+        raise Diverged(f"diverged at {e}; {kept}") from None
     finally:
         for s, h in handlers.items():
             signal.signal(s, h)

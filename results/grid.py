@@ -35,14 +35,19 @@ VARIANTS = {
 ABLATION_TASK = "Hopper"
 
 
-def grid(tasks, seeds_main, seeds_base):
+PARTS = ("main", "baselines", "ablations", "table1")
+
+
+def grid(tasks, seeds_main, seeds_base, parts=PARTS):
     """(env, critic, variant, seed) in the order they run: flow and mse on every task and seed first."""
-    jobs = [(t, c, "cpu", s) for s in seeds_main for t in tasks for c in ("flow", "mse")]
-    jobs += [(t, c, "cpu", s) for s in seeds_base for t in tasks for c in ("avc", "cve", "qd")]
-    if ABLATION_TASK in tasks:
-        jobs += [(ABLATION_TASK, "flow", v, s) for s in seeds_base for v in ("no_cov_weight", "no_vclip", "no_truncation")]
-    jobs += [(t, c, "table1", s) for s in seeds_base for t in tasks[:2] for c in ("flow", "mse")]
-    return jobs
+    jobs = {
+        "main": [(t, c, "cpu", s) for s in seeds_main for t in tasks for c in ("flow", "mse")],
+        "baselines": [(t, c, "cpu", s) for s in seeds_base for t in tasks for c in ("avc", "cve", "qd")],
+        "ablations": [(ABLATION_TASK, "flow", v, s) for s in seeds_base
+                      for v in ("no_cov_weight", "no_vclip", "no_truncation") if ABLATION_TASK in tasks],
+        "table1": [(t, c, "table1", s) for s in seeds_base for t in tasks[:2] for c in ("flow", "mse")],
+    }
+    return [j for p in parts for j in jobs[p]]
 
 
 def read_csv(path):
@@ -260,6 +265,7 @@ def main():
     p.add_argument("--steps", type=int, default=1_000_000, help="env steps per run")
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     p.add_argument("--seeds", type=int, default=5, help="seeds of flow and mse (the baselines get min(3, this))")
+    p.add_argument("--only", nargs="+", default=list(PARTS), choices=PARTS, help="parts of the grid to run")
     p.add_argument("--extra", default="", help="extra flowcritic.py flags for new runs (e.g. for a quick test)")
     a = p.parse_args()
     if a.jobs < 1 or a.steps < 1 or a.seeds < 1:
@@ -272,7 +278,7 @@ def main():
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # one driver per results folder
         except OSError:
             sys.exit(f"error: another grid.py is running on {a.out}")
-        jobs = grid(tuple(a.tasks), range(1, a.seeds + 1), range(1, min(3, a.seeds) + 1))
+        jobs = grid(tuple(a.tasks), range(1, a.seeds + 1), range(1, min(3, a.seeds) + 1), a.only)
         run_grid(jobs, a.out, a.runs_dir, a.steps, a.extra.split(), a.jobs)
     report(a.out, a.readme)
 
