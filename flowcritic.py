@@ -5,9 +5,11 @@ One file, read top to bottom against the paper's Algorithm 1: the equations are 
 (velocity field, Euler sampling, distributional TD target, clipped flow-matching loss, truncated
 estimator, CoV weights, weighted PPO loss), then the baseline critics, then one training loop.
 
-    python flowcritic.py --env Ant                     # FlowCritic at the paper's Table I defaults
-    python flowcritic.py --env Ant --critic mse        # PPO baseline (also avc, cve, qd)
-    python flowcritic.py --bench                       # iteration time and sampling GFLOP/s
+    python flowcritic.py --env HalfCheetah             # FlowCritic, cpu preset: 1M steps, ~11 min on 2 cores
+    python flowcritic.py --env Ant --preset paper      # the paper's Table I (30M steps: hours on a CPU)
+    python flowcritic.py --env Hopper --critic mse     # PPO baseline (also avc, cve, qd)
+    python flowcritic.py --resume runs/RUN/checkpoint.pt   # continue a stopped run in its folder
+    python flowcritic.py --bench --env HalfCheetah     # iteration time flow vs mse, sampling GFLOP/s
 
 Not included: the paper's Isaac Gym tasks (the MuJoCo tasks live in envs.py) and multi-GPU training.
 """
@@ -933,6 +935,8 @@ def threading_is_main():
 def benchmark(args):
     """Iteration time of flow vs mse at the given config, and GFLOP/s of the return sampling."""
     torch.set_num_threads(args.threads or os.cpu_count())
+    print(f"{args.env}, preset {args.preset} ({args.num_envs}x{args.num_steps}, critic {list(args.critic_hidden)}), "
+          f"CPU: {cpu_name()}, {torch.get_num_threads()} threads")
     dims = [args.critic_hidden[0]] * len(args.critic_hidden)
     x = torch.randn(8192, dims[0])
     w = torch.randn(dims[0], dims[0])
@@ -986,13 +990,15 @@ def benchmark(args):
           f"|dV_trunc| mean {(v32 - v16).abs().mean():.2e} max {(v32 - v16).abs().max():.2e} "
           f"(|V_trunc| mean {v32.abs().mean():.2f}), CoV median relative difference {rel:.2%}")
 
+    import tempfile
+
     times = {}
     for critic in ("mse", "flow"):
-        a = copy.copy(args)
-        a.critic, a.bench, a.resume, a.run_dir = critic, False, None, os.path.join("runs", f"bench_{critic}")
-        a.total_timesteps, a.checkpoint_every = 10**12, 10**9
         it = []
-        train(a, max_iterations=4, quiet=True, iter_times=it)
+        with tempfile.TemporaryDirectory() as tmp:
+            a = replace(args, critic=critic, bench=False, resume=None, run_dir=tmp, total_timesteps=10**12,
+                        checkpoint_every=10**9, eval_every=0)
+            train(a, max_iterations=6, quiet=True, iter_times=it)
         times[critic] = float(np.median(it[1:]))  # the first iteration pays one-off allocation costs
         print(f"{critic}: {times[critic]:.2f} s/iteration = {args.num_envs * args.num_steps / times[critic]:.0f} env steps/s")
     print(f"flow / mse iteration time: {times['flow'] / times['mse']:.2f}x")

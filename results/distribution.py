@@ -1,0 +1,149 @@
+"""Does the flow critic learn the return distribution? Its samples against Monte-Carlo returns.
+
+    python results/distribution.py --ckpt runs/grid/cpu/Hopper_flow_s1/checkpoint.pt
+
+From a few hundred states visited by the trained policy, each restored with set_state in many
+envs at once, the same (stochastic) policy is rolled out to get Monte-Carlo discounted returns, in
+the critic's units (rewards divided by the run's reward scale), over `--horizon` steps with the
+critic's value bootstrapping the rest (gamma^horizon of it) and no time limit. They are compared with
+`--samples` samples of the velocity field per state: std ratio, W1, calibration of the quantiles
+(PIT), and the CoV that the weights of Eq. 26 see (n = 10, as in training).
+"""
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import envs  # noqa: E402
+import flowcritic as fc  # noqa: E402
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ckpt", required=True, help="checkpoint.pt of a flow run on a built-in MuJoCo task")
+    p.add_argument("--states", type=int, default=200, help="states to test")
+    p.add_argument("--rollouts", type=int, default=32, help="Monte-Carlo rollouts per state")
+    p.add_argument("--horizon", type=int, default=500, help="rollout steps (gamma^horizon of the return is bootstrapped)")
+    p.add_argument("--samples", type=int, default=1000, help="critic samples per state")
+    p.add_argument("--out", default=os.path.join(ROOT, "results"), help="folder for distribution.png / .json")
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    if min(a.states, a.rollouts, a.horizon, a.samples) < 2:
+        sys.exit("error: --states, --rollouts, --horizon and --samples must be >= 2")
+    if not os.path.isdir(a.out) or not os.access(a.out, os.W_OK):
+        sys.exit(f"error: --out {a.out} is not a writable folder")
+    try:
+        ckpt = fc.load_checkpoint(a.ckpt)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    args = fc.Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["args"].items()
+                      if k in fc.Args.__dataclass_fields__})
+    if args.critic != "flow" or args.env not in envs.TASKS or args.env.startswith("Go2"):
+        sys.exit(f"error: {a.ckpt} is a {args.critic} run on {args.env}; this needs a flow run on a Gymnasium MuJoCo task")
+    torch.manual_seed(a.seed)
+    torch.set_num_threads(1)
+
+    env = envs.make(args.env, 16, seed=a.seed + 777)
+    actor = fc.Actor(env.obs_dim, env.act_dim, args.actor_hidden)
+    actor.load_state_dict(ckpt["actor"])
+    critic = fc.FlowCritic(env.critic_obs_dim, args)
+    critic.load_state_dict(ckpt["critic"])
+    obs_norm, cobs_norm = fc.Normalizer(env.obs_dim), fc.Normalizer(env.critic_obs_dim)
+    obs_norm.load_state_dict(ckpt["obs_norm"])
+    cobs_norm.load_state_dict(ckpt["cobs_norm"])
+    scale = float(torch.sqrt(ckpt["reward_scaler"]["var"][0] + 1e-8)) if args.scale_rewards else 1.0
+    nrm = (lambda o: obs_norm(o)) if args.norm_obs else (lambda o: o)
+    cnrm = (lambda o: cobs_norm(o)) if args.norm_obs else (lambda o: o)
+    lo, hi = env.action_low, env.action_high
+
+    # states the trained policy visits: snapshots every 37 steps of 16 envs after a 100-step warm-up
+    qpos, qvel, cobs = [], [], []
+    obs = env.reset()
+    with torch.inference_mode():
+        for t in range(100 + 37 * (a.states // 16 + 1)):
+            if t >= 100 and (t - 100) % 37 == 0:
+                qpos.append(env.qpos.copy()), qvel.append(env.qvel.copy()), cobs.append(env.critic_obs())
+            obs = env.step(torch.clamp(actor.dist(nrm(obs)).sample(), lo, hi))[0]
+    env.close()
+    qpos, qvel = np.concatenate(qpos)[: a.states], np.concatenate(qvel)[: a.states]
+    cobs = torch.cat(cobs)[: a.states]
+
+    # Monte-Carlo: every state in `rollouts` envs, the stochastic policy, termination ends the return
+    mc = envs.make(args.env, a.states * a.rollouts, seed=a.seed + 999)
+    mc.max_episode_steps = 10**9  # no time limit: the critic bootstraps through time limits
+    obs = mc.set_state(np.repeat(qpos, a.rollouts, 0), np.repeat(qvel, a.rollouts, 0))
+    ret = torch.zeros(a.states * a.rollouts, dtype=torch.float64)
+    alive = torch.ones_like(ret, dtype=torch.bool)
+    with torch.inference_mode():
+        for k in range(a.horizon):
+            obs, r, term, trunc, _ = mc.step(torch.clamp(actor.dist(nrm(obs)).sample(), lo, hi))
+            ret += torch.where(alive, args.gamma**k * r.double() / scale, 0.0)
+            alive &= ~(term | trunc)
+        z_end = fc.sample_returns(critic.field, cnrm(mc.critic_obs()), torch.randn(len(ret), args.n_samples))
+        ret += torch.where(alive, args.gamma**a.horizon * fc.truncated_mean(z_end, args.trunc_m).double(), 0.0)
+    mc.close()
+    mc_ret = ret.view(a.states, a.rollouts).numpy()
+
+    with torch.inference_mode():
+        z = fc.sample_returns(critic.field, cnrm(cobs), torch.randn(a.states, a.samples)).double().numpy()
+        z10 = fc.sample_returns(critic.field, cnrm(cobs), torch.randn(a.states, args.n_samples)).numpy()
+
+    qs = np.linspace(0.01, 0.99, 99)
+    mc_std, z_std = mc_ret.std(1), z.std(1)
+    w1 = np.abs(np.quantile(z, qs, axis=1) - np.quantile(mc_ret, qs, axis=1)).mean(0)
+    pit = np.array([(z[i][None, :] < mc_ret[i][:, None]).mean(1) for i in range(a.states)]).ravel()
+    lo10, hi90 = np.quantile(z, 0.1, axis=1), np.quantile(z, 0.9, axis=1)
+    cover80 = ((mc_ret >= lo10[:, None]) & (mc_ret <= hi90[:, None])).mean()
+    cov_mc = mc_std / np.abs(mc_ret.mean(1))
+    cov_z10 = z10.std(1) / np.abs(z10.mean(1))
+    res = {
+        "ckpt": a.ckpt, "env": args.env, "global_step": ckpt["global_step"], "states": a.states,
+        "rollouts": a.rollouts, "horizon": a.horizon, "samples": a.samples,
+        "mc_return_mean": float(mc_ret.mean()), "critic_mean": float(z.mean()),
+        "mean_error_median": float(np.median(np.abs(z.mean(1) - mc_ret.mean(1)))),
+        "std_ratio_median": float(np.median(z_std / mc_std)),
+        "std_ratio_q25_q75": [float(np.quantile(z_std / mc_std, q)) for q in (0.25, 0.75)],
+        "w1_median": float(np.median(w1)), "w1_over_mc_std_median": float(np.median(w1 / mc_std)),
+        "coverage_of_critic_10_90_interval": float(cover80),
+        "cov_mc_median": float(np.median(cov_mc)), "cov_critic_n10_median": float(np.median(cov_z10)),
+    }
+    print(json.dumps(res))
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    ax[0].loglog(mc_std, z_std, ".", ms=4)
+    m = [min(mc_std.min(), z_std.min()), max(mc_std.max(), z_std.max())]
+    ax[0].plot(m, m, "k--", lw=1, label="equal")
+    ax[0].set_xlabel("Monte-Carlo return std")
+    ax[0].set_ylabel("critic sample std")
+    ax[0].set_title(f"spread: median ratio {res['std_ratio_median']:.2f}")
+    ax[0].legend()
+    ax[1].hist(pit, bins=20, range=(0, 1), density=True)
+    ax[1].axhline(1, color="k", ls="--", lw=1)
+    ax[1].set_xlabel("critic CDF at the Monte-Carlo return (PIT)")
+    ax[1].set_title(f"calibration: {cover80:.0%} inside the 10-90 % interval")
+    order = np.argsort(mc_std)
+    for j, i in enumerate(order[[len(order) // 4, len(order) // 2, 3 * len(order) // 4]]):
+        ax[2].hist(mc_ret[i], bins=15, alpha=0.35, density=True, color=f"C{j}")
+        ax[2].hist(z[i], bins=40, density=True, histtype="step", color=f"C{j}")
+    ax[2].set_xlabel("return (critic units)")
+    ax[2].set_title("3 states: Monte-Carlo (filled) vs critic (line)")
+    fig.suptitle(f"{args.env}, FlowCritic at {ckpt['global_step']:,} steps: {a.states} states, "
+                 f"{a.rollouts} rollouts each, {a.samples} critic samples", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(os.path.join(a.out, "distribution.png"), dpi=110)
+    with open(os.path.join(a.out, "distribution.json"), "w") as f:
+        json.dump(res, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
