@@ -377,6 +377,8 @@ class FlowCritic(nn.Module):
         v_new = self.field(obs, o, t)
         with torch.no_grad():
             v_old = self.old(obs, o, t)
+            # how often the trust region of Eq. 19 binds: logged as losses/vclip_frac
+            self.vclip_frac = ((v_new - v_old).abs() > self.args.vclip_delta).float().mean()
         return flow_matching_loss(v_new, v_old, u, self.args.vclip_delta if self.args.vclip else None)
 
 
@@ -812,12 +814,14 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
             b_act, b_logp = act_buf.reshape(-1, act_dim), logp_buf.reshape(-1)
             b_adv, b_tgt = advantages.reshape(-1), targets.reshape(batch_size, -1)
             critic.begin_update()
-            clipfracs = []
+            clipfracs, vclipfracs = [], []
             for epoch in range(args.update_epochs):
                 perm = torch.randperm(batch_size, device=device)
                 for start in range(0, batch_size, minibatch_size):
                     mb = perm[start : start + minibatch_size]
                     v_loss = critic.loss(b_cobs[mb], b_tgt[mb])
+                    if args.critic == "flow":
+                        vclipfracs.append(critic.vclip_frac)
                     critic_opt.zero_grad(set_to_none=True)
                     v_loss.backward()
                     nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
@@ -879,6 +883,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
             }
             if args.critic == "flow":
                 scalars["losses/flow_loss"] = v_loss.item()
+                scalars["losses/vclip_frac"] = torch.stack(vclipfracs).mean().item()
             for k, v in scalars.items():
                 if not (isinstance(v, float) and math.isnan(v)):
                     writer.add_scalar(k, v, global_step)
@@ -992,14 +997,18 @@ def benchmark(args):
 
     import tempfile
 
-    times = {}
-    for critic in ("mse", "flow"):
-        it = []
-        with tempfile.TemporaryDirectory() as tmp:
-            a = replace(args, critic=critic, bench=False, resume=None, run_dir=tmp, total_timesteps=10**12,
-                        checkpoint_every=10**9, eval_every=0)
-            train(a, max_iterations=6, quiet=True, iter_times=it)
-        times[critic] = float(np.median(it[1:]))  # the first iteration pays one-off allocation costs
+    # Interleaved rounds, so that a machine whose load changes affects both critics alike.
+    it = {"mse": [], "flow": []}
+    for _ in range(3):
+        for critic in it:
+            times = []
+            with tempfile.TemporaryDirectory() as tmp:
+                a = replace(args, critic=critic, bench=False, resume=None, run_dir=tmp, total_timesteps=10**12,
+                            checkpoint_every=10**9, eval_every=0)
+                train(a, max_iterations=4, quiet=True, iter_times=times)
+            it[critic] += times[1:]  # the first iteration pays one-off allocation costs
+    times = {c: float(np.median(v)) for c, v in it.items()}
+    for critic in it:
         print(f"{critic}: {times[critic]:.2f} s/iteration = {args.num_envs * args.num_steps / times[critic]:.0f} env steps/s")
     print(f"flow / mse iteration time: {times['flow'] / times['mse']:.2f}x")
 

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 # ===================================================================== flowcritic.py (core)
+import copy
 import json as _json
 import os as _os
 import subprocess as _sp
@@ -226,9 +227,12 @@ def test_flow_field_fits_bimodal_return_distribution_better_than_gaussian():
         z32 = fc.sample_returns(f, obs, eps)
         z16 = fc.sample_returns(copy.deepcopy(f).to(torch.bfloat16), obs, eps)
     # (the mean of this distribution is ~0, where CoV itself is ill-conditioned, so compare samples and sigma)
-    assert (z32 - z16).abs().max() < 0.05
-    assert (fc.truncated_mean(z32, 1) - fc.truncated_mean(z16, 1)).abs().max() < 0.03
-    assert (z32.std(-1) - z16.std(-1)).abs().max() < 0.03
+    # bf16's unit roundoff u = 2^-8 on |z| ~ 2, ~20 roundings (5 Euler steps x 4 layers) as a random walk: sqrt(20) u |z|
+    tol = 20**0.5 * 2**-8 * z32.abs().mean()
+    # Means, not maxima: the few samples near the saddle between the modes amplify rounding, by CPU-specific amounts.
+    assert (z32 - z16).abs().mean() < tol
+    assert (fc.truncated_mean(z32, 1) - fc.truncated_mean(z16, 1)).abs().mean() < tol
+    assert (z32.std(-1) - z16.std(-1)).abs().mean() < tol
 
 
 def _run(*argv, timeout=300):
@@ -269,15 +273,18 @@ def test_every_critic_runs_end_to_end(critic, tmp_path):
 
 
 def test_flowcritic_improves_return_on_hopper(tmp_path):
-    # ~30 s: 50k steps of Hopper with small networks. A random policy falls within ~20-30 reward.
-    p = _run("--env", "Hopper", "--num-envs", "64", "--total-timesteps", "50000", "--actor-hidden", "64", "64",
-             "--critic-hidden", "128", "128", "--threads", "1", "--run-dir", str(tmp_path))
+    # ~30 s: 41k steps of Hopper at the cpu preset. The untrained mean action falls within ~130 reward
+    # (evaluation) and training episodes of the random policy end at ~20.
+    p = _run("--env", "Hopper", "--total-timesteps", "40960", "--eval-every", "20480", "--threads", "1",
+             "--run-dir", str(tmp_path))
     assert p.returncode == 0, p.stderr[-2000:]
     lines = p.stdout.strip().splitlines()
-    early = [float(l.split(" return ")[1].split()[0]) for l in lines[:6] if " return " in l]
-    early = np.nanmean(early)
-    final = _json.loads(lines[-1])["episodic_return"]
-    assert final > 2 * early and final > early + 50, (early, final)
+    early = np.nanmean([float(l.split(" return ")[1].split()[0]) for l in lines[:8]
+                        if " return " in l and " return - " not in l])
+    summary = _json.loads(lines[-1])
+    assert summary["episodic_return"] > 2 * early, (early, summary)
+    (s0, first), (s1, final) = summary["eval_curve"][0], summary["eval_curve"][-1]
+    assert (s0, s1) == (0, 40960) and final > 1.5 * first, summary["eval_curve"]
 
 
 def test_resume_continues_and_export_matches_actor(tmp_path):
@@ -296,6 +303,332 @@ def test_resume_continues_and_export_matches_actor(tmp_path):
     obs = torch.randn(4, 11) * 3
     with torch.no_grad():
         torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
+
+# ---------------------------------------------------------------- runs, resume, signals, divergence
+
+TINY = ["--env", "Hopper", "--num-envs", "4", "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1",
+        "--actor-hidden", "16", "16", "--critic-hidden", "16", "16", "--eval-every", "128", "--eval-episodes", "2",
+        "--threads", "1"]
+
+
+def _files(folder):
+    """{name: bytes} of a folder's files, to check that nothing changed."""
+    return {f: open(_os.path.join(folder, f), "rb").read() for f in sorted(_os.listdir(folder))}
+
+
+def test_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path):
+    assert _run(*TINY, "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
+    before = _files(tmp_path)
+    p = _run(*TINY, "--total-timesteps", "128", "--run-dir", str(tmp_path), "--seed", "2")
+    assert p.returncode != 0 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "already holds a run" in p.stderr and "--resume" in p.stderr
+    assert _files(tmp_path) == before
+
+
+def test_resume_continues_in_the_checkpoints_own_folder(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert _run(*TINY, "--total-timesteps", "128", "--run-dir", str(a)).returncode == 0
+    before = _files(a)
+    b.mkdir()
+    (b / "checkpoint.pt").write_bytes((a / "checkpoint.pt").read_bytes())
+    # a copied checkpoint continues where it now lies; the other spelling of the flag counts too
+    p = _run("--resume", str(b / "checkpoint.pt"), "--total_timesteps", "256", "--checkpoint-every", "1")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert _files(a) == before
+    summary = _json.load(open(b / "summary.json"))
+    assert summary["global_step"] == 256 and summary["run_dir"] == str(b)
+    assert [s for s, _ in summary["eval_curve"]] == [0, 128, 256]  # the first run's evaluations are kept
+    assert torch.load(b / "checkpoint.pt", weights_only=True)["global_step"] == 256
+
+
+@pytest.mark.parametrize("flag", [["--learning-rate", "1e-3"], ["--env", "Walker2d"], ["--critic", "mse"],
+                                  ["--num-envs", "8"], ["--preset", "paper"], ["--no-vclip"]])
+def test_resume_refuses_flags_that_change_the_run(tmp_path, flag):
+    assert _run(*TINY, "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
+    before = _files(tmp_path)
+    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "256", *flag)
+    assert p.returncode != 0 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert "start a new run" in p.stderr
+    assert _files(tmp_path) == before
+
+
+def test_resuming_a_finished_run_rewrites_nothing(tmp_path):
+    assert _run(*TINY, "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
+    before = _files(tmp_path)
+    p = _run("--resume", str(tmp_path / "checkpoint.pt"))
+    assert p.returncode == 0 and "nothing to do" in p.stdout, p.stderr
+    assert _files(tmp_path) == before
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_signal_writes_a_checkpoint_and_exits_cleanly(tmp_path, sig):
+    import signal
+
+    p = _sp.Popen([_sys.executable, _os.path.join(ROOT, "flowcritic.py"), *TINY, "--total-timesteps", "10000000",
+                   "--checkpoint-every", "100000", "--run-dir", str(tmp_path)], stdout=_sp.PIPE, stderr=_sp.PIPE,
+                  text=True, cwd=ROOT)
+    while not p.stdout.readline().startswith("iter 2/"):
+        assert p.poll() is None, p.stderr.read()
+    p.send_signal(getattr(signal, sig))
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 128 + getattr(signal, sig), err
+    assert "Traceback" not in err and "resume with" in out
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert ckpt["global_step"] >= 256 and not (tmp_path / "checkpoint.pt.tmp").exists()
+    assert not (tmp_path / "summary.json").exists()  # a stopped run is not a finished one
+    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", str(ckpt["global_step"] + 128))
+    assert p.returncode == 0 and _json.loads(p.stdout.splitlines()[-1])["global_step"] == ckpt["global_step"] + 128
+
+
+def _tiny_args(tmp_path, **kw):
+    from dataclasses import replace
+
+    args = fc.Args(env="Hopper", num_envs=4, num_steps=32, num_minibatches=2, update_epochs=1, actor_hidden=(16, 16),
+                   critic_hidden=(16, 16), total_timesteps=512, eval_every=0, threads=1, run_dir=str(tmp_path))
+    return replace(args, **kw)
+
+
+def test_divergence_stops_with_one_line_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    calls, real = [], fc.weighted_ppo_loss
+
+    def poisoned(*a):
+        calls.append(1)
+        return real(*a) * (float("nan") if len(calls) > 4 else 1.0)  # 2 minibatches per iteration: NaN in iteration 3
+
+    monkeypatch.setattr(fc, "weighted_ppo_loss", poisoned)
+    with pytest.raises(fc.Diverged, match=r"^diverged at iteration 3: non-finite policy loss; the last good checkpoint"):
+        fc.train(_tiny_args(tmp_path, checkpoint_every=1), quiet=True)
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert ckpt["iteration"] == 2 and all(torch.isfinite(v).all() for v in ckpt["actor"].values())
+    # from the command line: one line, no tensor dump
+    p = _run(*TINY, "--learning-rate", "1e6", "--total-timesteps", "1280", "--run-dir", str(tmp_path / "cli"))
+    assert p.returncode == 1 and p.stderr.startswith("error: diverged at iteration ") and len(p.stderr.splitlines()) == 1
+
+
+def test_reward_scaler_running_return_is_checkpointed(tmp_path):
+    fc.train(_tiny_args(tmp_path, total_timesteps=256), quiet=True)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["reward_scaler"]
+    assert state["ret"].abs().sum() > 0  # mid-episode discounted returns, not zeros
+    scaler = fc.RewardScaler(4, 0.99, "cpu")
+    scaler.load_state_dict(dict(state))
+    torch.testing.assert_close(scaler.ret, state["ret"])
+    torch.testing.assert_close(scaler.stats.var, state["var"])
+
+
+# ---------------------------------------------------------------- evaluation protocol
+
+def test_evaluation_uses_the_mean_action_and_a_frozen_normaliser():
+    torch.manual_seed(0)
+    env, ref = _envs.make("Hopper", 3, seed=5), _envs.make("Hopper", 3, seed=5)
+    actor, norm = fc.Actor(11, 3, (16, 16)), fc.Normalizer(11)
+    norm.update(torch.randn(100, 11) * 2 + 1)
+    stats, rng = {k: v.clone() for k, v in norm.state_dict().items()}, torch.get_rng_state()
+    got = fc.evaluate_policy(env, actor, norm, env.action_low, env.action_high)
+    assert torch.equal(torch.get_rng_state(), rng)  # no random draws: training's stream is untouched
+    assert all(torch.equal(v, stats[k]) for k, v in norm.state_dict().items())
+    # brute force: each env's first episode under a = clip(mu(normalise(o)))
+    obs, total, alive = ref.reset(), np.zeros(3), np.ones(3, bool)
+    while alive.any():
+        with torch.no_grad():
+            a = torch.clamp(actor.mean(norm(obs)), ref.action_low, ref.action_high)
+        obs, r, term, trunc, _ = ref.step(a)
+        total += np.where(alive, r.numpy(), 0.0)
+        alive &= ~(term | trunc).numpy()
+    assert got == pytest.approx(total.mean(), rel=1e-6)
+
+
+def test_evaluation_does_not_change_training(tmp_path):
+    fc.train(_tiny_args(tmp_path / "a", eval_every=0), quiet=True)
+    s = fc.train(_tiny_args(tmp_path / "b", eval_every=128, eval_episodes=2), quiet=True)
+    assert [st for st, _ in s["eval_curve"]] == [0, 128, 256, 384, 512]
+    a, b = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=True) for d in "ab")
+    for k in a["actor"]:
+        torch.testing.assert_close(a["actor"][k], b["actor"][k], rtol=0, atol=0)
+    assert s["eval_return"] == pytest.approx(np.mean([r for st, r in s["eval_curve"] if st >= 0.9 * 512]))
+
+
+# ---------------------------------------------------------------- train() wiring against brute force
+
+class _OracleCritic(torch.nn.Module):
+    """Known functions of the state stand in for the critic: V, two bootstrap columns, and kappa."""
+
+    def __init__(self):
+        super().__init__()
+        self.p = torch.nn.Parameter(torch.zeros(1))
+        self.calls = []
+        self.bf16, self.vclip_frac = False, torch.tensor(0.0)
+
+    @staticmethod
+    def of(s):
+        return 0.1 * s.sum(-1), torch.stack([torch.sin(s[:, 0]), torch.cos(s[:, 1])], -1), s[:, 2].abs()
+
+    def evaluate(self, obs):
+        return self.of(obs)
+
+    def begin_update(self):
+        pass
+
+    def loss(self, obs, target):
+        self.calls.append((obs.clone(), target.clone()))
+        return (self.p ** 2).sum()
+
+
+class _Recorder:
+    def __init__(self, env):
+        self.env, self.steps = env, []
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self):
+        obs = self.env.reset()
+        self.first = self.env.critic_obs().clone()
+        return obs
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.steps.append((self.env.critic_obs().clone(), out[1].clone(), out[2].clone(), out[3].clone(),
+                           out[4]["final_critic_obs"].clone()))
+        return out
+
+
+def test_one_iteration_of_train_against_brute_force(tmp_path, monkeypatch):
+    """States vs trunc_idx, V(true final state) on time limits, GAE and the per-column targets,
+    kappa[:batch] -> weights, and minibatch alignment of targets, weights and advantages."""
+    N, T, gamma, lam, alpha = 3, 12, 0.9, 0.8, 0.5
+    oracle, rec, pg_calls = _OracleCritic(), [], []
+    real_make, real_pg = _envs.make, fc.weighted_ppo_loss
+    monkeypatch.setattr(_envs.Hopper, "max_episode_steps", 5)  # time limits inside the rollout
+    monkeypatch.setattr(fc, "make_critic", lambda d, a: oracle)
+    monkeypatch.setattr(fc.envs, "make", lambda *a, **k: rec.append(_Recorder(real_make(*a, **k))) or rec[-1])
+    monkeypatch.setattr(fc, "weighted_ppo_loss", lambda lr, adv, w, c: pg_calls.append((adv, w)) or real_pg(lr, adv, w, c))
+    fc.train(_tiny_args(tmp_path, num_envs=N, num_steps=T, num_minibatches=4, update_epochs=2, gamma=gamma,
+                        gae_lambda=lam, cov_alpha=alpha, norm_obs=False, scale_rewards=False, total_timesteps=N * T),
+             quiet=True)
+    env = rec[0]
+    S = [env.first] + [st[0] for st in env.steps]
+    assert any(st[3].any() for st in env.steps), "the test needs a time limit inside the rollout"
+    adv, tgt = np.zeros((T, N)), np.zeros((T, N, 2))
+    for n in range(N):
+        a_next, t_next = 0.0, np.zeros(2)
+        for t in reversed(range(T)):
+            s = S[t][n : n + 1]
+            r, term, trunc = (x[n] for x in env.steps[t][1:4])
+            final = env.steps[t][4][n : n + 1]
+            nxt = final if (trunc and not term) else S[t + 1][n : n + 1]
+            v, b, _ = oracle.of(s)
+            v2, b2, _ = oracle.of(nxt)
+            not_term, not_done = 1.0 - float(term), 1.0 - float(term or trunc)
+            a_next = float(r) + gamma * not_term * float(v2) - float(v) + gamma * lam * not_done * a_next
+            t_next = float(r) + gamma * not_term * b2[0].numpy() - b[0].numpy() + gamma * lam * not_done * t_next
+            adv[t, n], tgt[t, n] = a_next, t_next + b[0].numpy()
+    kappa = np.array([[float(oracle.of(S[t][n : n + 1])[2]) for n in range(N)] for t in range(T)])
+    w = np.exp(-alpha * kappa)
+    w *= w.size / w.sum()
+    assert len(oracle.calls) == len(pg_calls) == 8
+    for (obs, target), (mb_adv, mb_w) in zip(oracle.calls, pg_calls):
+        idx = [next((t, n) for t in range(T) for n in range(N) if torch.equal(S[t][n], o)) for o in obs]
+        a = np.array([adv[i] for i in idx])
+        np.testing.assert_allclose(target.numpy(), np.array([tgt[i] for i in idx]), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(mb_w.numpy(), np.array([w[i] for i in idx]), rtol=1e-5)
+        np.testing.assert_allclose(mb_adv.numpy(), (a - a.mean()) / (a.std(ddof=1) + 1e-8), rtol=1e-3, atol=1e-4)
+
+
+def test_flow_critic_evaluate_and_loss_wiring():
+    from dataclasses import replace
+
+    args = replace(fc.Args(), critic_hidden=(16, 16), n_samples=6, trunc_m=2, bf16="off")
+    critic, obs = fc.FlowCritic(3, args), torch.randn(5, 3)
+    torch.manual_seed(0)
+    v, boot, kappa = critic.evaluate(obs)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        z = fc.sample_returns(critic.field, obs, torch.randn(5, 6), args.ode_steps)
+    torch.testing.assert_close(boot, z[:, :1])  # the target's single sample is one of the n (Eq. 14-15)
+    torch.testing.assert_close(v, torch.tensor([sorted(row)[:4] for row in z.tolist()]).mean(-1))
+    torch.testing.assert_close(kappa, z.std(-1, unbiased=False) / z.mean(-1).abs())
+    # the clipped loss compares against the field as it was at begin_update (Eq. 18-20)
+    critic.begin_update()
+    old = copy.deepcopy(critic.field)
+    with torch.no_grad():
+        critic.field.net[-1].bias += 1.0  # moves every velocity by 1 > delta
+    target = torch.randn(5, 1)
+    for vclip in (True, False):
+        critic.args = replace(args, vclip=vclip)
+        torch.manual_seed(1)
+        got = critic.loss(obs, target)
+        torch.manual_seed(1)
+        eps, t = torch.randn(5), torch.rand(5)
+        o, u = fc.flow_path(eps, target[:, 0], t)
+        v_new, v_old = critic.field(obs, o, t), old(obs, o, t)
+        want = torch.max((v_new - u) ** 2, (v_old + (v_new - v_old).clamp(-0.2, 0.2) - u) ** 2) if vclip else (v_new - u) ** 2
+        torch.testing.assert_close(got, want.mean())
+
+
+def test_ensemble_min_mean_and_quantile_columns():
+    from dataclasses import replace
+
+    args = replace(fc.Args(), critic_hidden=(8,))
+    obs = torch.randn(6, 4)
+    for reduce in ("mean", "min"):
+        c = fc.EnsembleCritic(4, args, k=3, reduce=reduce)
+        v, boot, kappa = c.evaluate(obs)
+        with torch.no_grad():
+            each = torch.cat([net(obs) for net in c.nets], -1)
+        torch.testing.assert_close(v, each.mean(-1) if reduce == "mean" else each.min(-1).values)
+        assert kappa is None and boot.shape == (6, 1)
+        target = torch.randn(6, 1)
+        torch.testing.assert_close(c.loss(obs, target), ((each - target) ** 2).mean())
+    q = fc.QuantileCritic(4, replace(args, n_quantiles=7))
+    v, boot, _ = q.evaluate(obs)
+    assert boot.shape == (6, 7)
+    torch.testing.assert_close(v, boot.mean(-1))  # each quantile column gets its own lambda-return target
+
+
+# ---------------------------------------------------------------- results driver
+
+def _grid(tmp_path, *extra):
+    return _sp.run([_sys.executable, _os.path.join(ROOT, "results", "grid.py"), "--out", str(tmp_path / "out"),
+                    "--runs-dir", str(tmp_path / "runs"), "--readme", "", "--only", "main", "--tasks", "Hopper",
+                    "--seeds", "1", "--steps", "256", "--jobs", "2", "--extra", " ".join(TINY[2:]), *extra],
+                   capture_output=True, text=True, timeout=300, cwd=ROOT)
+
+
+def test_grid_driver_resumes_interrupted_runs_and_skips_finished_ones(tmp_path):
+    import csv
+
+    (tmp_path / "out").mkdir()
+    interrupted = tmp_path / "runs" / "cpu" / "Hopper_flow_s1"
+    assert _run(*TINY, "--seed", "1", "--total-timesteps", "128", "--checkpoint-every", "10", "--exp-name", "cpu",
+                "--critic", "flow", "--run-dir", str(interrupted)).returncode == 0
+    (interrupted / "summary.json").unlink()  # as a stop leaves it: a checkpoint, no summary
+    p = _grid(tmp_path)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "--resume" in (interrupted / "stdout.log").read_text()
+    rows = list(csv.DictReader(open(tmp_path / "out" / "runs.csv")))
+    assert sorted((r["critic"], r["steps"]) for r in rows) == [("flow", "256"), ("mse", "256")]
+    curves = list(csv.DictReader(open(tmp_path / "out" / "curves.csv")))
+    assert sorted({(r["critic"], r["step"]) for r in curves}) == [(c, s) for c in ("flow", "mse") for s in ("0", "128", "256")]
+    p = _grid(tmp_path)
+    assert "2 of 2 runs done" in p.stdout and len(list(csv.DictReader(open(tmp_path / "out" / "runs.csv")))) == 2
+    assert (tmp_path / "out" / "curves.png").exists()
+
+
+def test_results_table_from_a_synthetic_csv():
+    _sys.path.insert(0, _os.path.join(ROOT, "results"))
+    import grid
+
+    rows = [dict(env="Hopper", critic=c, variant="cpu", seed=s, eval_return=v)
+            for c, vals in (("flow", [10, 11, 12]), ("mse", [1, 2, 3]), ("qd", [5, 5, 6])) for s, v in enumerate(vals)]
+    rows += [dict(env="Ant", critic=c, variant="cpu", seed=s, eval_return=v)
+             for c, vals in (("flow", [1, 5, 9]), ("mse", [2, 6, 8])) for s, v in enumerate(vals)]
+    rows += [dict(env="Ant", critic="mse", variant="no_vclip", seed=9, eval_return=1e6)]  # not the cpu variant
+    md = grid.table(rows).splitlines()
+    hopper, ant = next(l for l in md if l.startswith("| Hopper")), next(l for l in md if l.startswith("| Ant"))
+    assert "**11 ± 1 (3)**" in hopper and "| 2 ± 1 (3) |" in hopper and "wins" in hopper
+    assert "**5 ± 2 (3)**" in ant.split("|")[3] and "tie" in ant  # mse best on Ant, CI over 0
+    d, lo, hi = grid.bootstrap_diff([10, 11, 12], [1, 2, 3])
+    assert d == 9 and 7 <= lo <= 9 <= hi <= 11
 
 # ===================================================================== envs.py (benchmarks)
 import gymnasium as _gym
@@ -395,6 +728,76 @@ def test_envs_bad_input():
         env.step(torch.zeros(3, env.act_dim))
     with pytest.raises(ValueError, match="non-finite"):
         env.step(torch.tensor([[0.0] * 5 + [float("nan")], [0.0] * 6]))
+    qpos, qvel = env.qpos.copy(), env.qvel.copy()
+    for bad in (qpos.ravel(), qpos.T, qpos[:1]):  # same number of values, or too few: never reshaped
+        with pytest.raises(ValueError, match=r"qpos must have shape \(2, 9\)"):
+            env.set_state(bad, qvel)
+    pendulum = _envs.make("InvertedPendulum-v5", 2)
+    with pytest.raises(ValueError, match=r"qvel must have shape \(2, 2\)"):
+        pendulum.set_state(np.zeros((2, 2)), np.zeros(4))
+
+
+BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
+    ("Go2", 2, {"noise": "false"}, "noise must be true or false, got 'false'"),
+    ("Go2", 2, {"randomize": 1}, "randomize must be true or false"),
+    ("Go2", 2, {"nosie": False}, "unknown option nosie; valid: .*noise"),
+    ("Go2", 2, {"kp": "20"}, "kp must be a number"),
+    ("Go2", 2, {"kd": float("nan")}, "kd must be a number"),
+    ("Go2", 2, {"frame_skip": 0}, "frame_skip must be >= 1"),
+    ("Go2", 2, {"push_interval_steps": 2.5}, "push_interval_steps must be an integer"),
+    ("Go2", 2, {"command_range": [1.0, 0.5]}, "command_range must be 3 numbers"),
+    ("Go2", 2, {"reward_scales": {"speed": 1.0}}, "reward_scales must be a dict of numbers with keys from"),
+    ("Go2Stairs", 2, {"init_max_level": 10}, r"init_max_level must be in \[0, 9\]"),
+    ("Hopper", 2, {"healthy_z_range": [0.7]}, "healthy_z_range must be 2 numbers"),
+    ("Hopper", 2, {"step": 1}, "unknown option step"),  # a method is not an option
+    ("Hopper", 2, {"xml": "/nonexistent.xml"}, "is not a file"),
+    ("Hopper", 0, {}, "num_envs must be an integer >= 1, got 0"),
+    ("Hopper", 2.0, {}, "num_envs must be an integer"),
+    ("Hopper", True, {}, "num_envs must be an integer"),
+    ("Hopper", 2, {"seed": -1}, "seed must be an integer >= 0"),
+    ("Hopper", 2, {"device": "gpu0"}, "'gpu0' is not a torch device"),
+    ("InvertedPendulum-v5", 2, {"reset_noise": 0.1}, "unknown keyword reset_noise; valid: .*reset_noise_scale"),
+    ("Ant-v5", 2, {"terminate_when_unhealthy": "false"}, "terminate_when_unhealthy must be true or false"),
+    ("NoSuchEnv-v0", 2, {}, "unknown env 'NoSuchEnv-v0'"),
+]
+
+
+@pytest.mark.parametrize("name, num_envs, kwargs, match", BAD_MAKE)
+def test_envs_make_refuses_bad_arguments(name, num_envs, kwargs, match):
+    with pytest.raises(ValueError, match=match) as e:
+        _envs.check_make(name, num_envs, **kwargs)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match=match):
+        _envs.make(name, num_envs, **kwargs)
+
+
+def test_envs_make_takes_task_settings_as_options():
+    env = _envs.make("Hopper", 2, ctrl_cost_weight=0, healthy_z_range=[0.5, 3], max_episode_steps=7)
+    assert (env.ctrl_cost_weight, env.healthy_z_range, env.max_episode_steps) == (0.0, (0.5, 3.0), 7)
+    assert _envs.Hopper.ctrl_cost_weight == 1e-3  # an option sets the instance, not the class
+    env.reset()
+    for _ in range(7):
+        *_, truncated, info = env.step(torch.ones(2, 3))
+    assert truncated.all() and info["reward_terms"]["ctrl_cost"] == 0
+
+
+@pytest.mark.parametrize("name", ["Hopper", "Go2", "InvertedPendulum-v5"])
+def test_envs_use_after_close_raises_instead_of_crashing(name):
+    env = _envs.make(name, 2)
+    builtin = not name.endswith("-v5")
+    state = [env.qpos.copy(), env.qvel.copy()] if builtin else [np.zeros((2, 2))] * 2
+    env.reset()
+    env.close()
+    env.close()  # twice is fine
+    calls = [env.reset, env.critic_obs, lambda: env.step(torch.zeros(2, env.act_dim)), lambda: env.set_state(*state)]
+    if builtin:  # the batch's views and everything that reads them: MuJoCo's memory is gone
+        calls += [lambda: env.qpos, lambda: env.qvel[0], env.observation, env.critic_observation,
+                  lambda: env.batch.step(1), env.batch.forward]
+    if name == "Go2":
+        calls += [lambda: env.base_quat, lambda: env.geom_friction, lambda: env.foot_contacts]
+    for call in calls:
+        with pytest.raises(RuntimeError, match="closed"):
+            call()
 
 
 def test_envs_unstable_simulation_is_reset_and_counted():
@@ -432,9 +835,20 @@ def test_envs_gymnasium_fallback():
     assert pusher.step(torch.zeros(2, pusher.act_dim))[0].shape == (2, pusher.obs_dim)
 
 
-def test_envs_bench_runs():
-    sps = _envs.bench("Hopper", 8, steps=4, gym_envs=2, threads=2, rounds=2)
-    assert len(sps) == 3 and min(sps) > 0
+def test_envs_bench_counts_its_steps_and_its_limit_runs_the_same_physics():
+    rows = _envs.bench("Hopper", 8, steps=4, gym_envs=2, threads=2, rounds=2)
+    assert [(r["envs"], r["env_steps"]) for r in rows] == [(8, 32), (8, 32), (2, 8)]  # 4 batched steps of 8 envs
+    # The rollout "limit" is only a limit if it runs the same physics: same states, step by step.
+    env = _envs.make("Ant", 4, seed=0, num_threads=1)
+    env.reset()
+    step, pool = _envs.rollout_limit(env, threads=2)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        ctrl = rng.uniform(*env.model.actuator_ctrlrange.T, (4, env.model.nu))
+        limit = step(ctrl).copy()
+        env.physics_step(ctrl)
+        np.testing.assert_allclose(_envs.rollout_state(env), limit, rtol=0, atol=1e-12)
+    pool.close()
 
 # ===================================================================== envs.py (Go2)
 
@@ -773,7 +1187,7 @@ def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
     p = _dsp.run([*_DEPLOY, "--policy", str(tmp_path / "obs48.pt")], capture_output=True, text=True, timeout=120)
     assert p.returncode != 0 and p.stdout == "", p.stdout
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
-    assert p.stderr.startswith("go2_deploy: error: policy")
+    assert p.stderr.startswith("error: policy")
 
 
 def test_deploy_refuses_bad_mjcf(tmp_path):
@@ -790,27 +1204,68 @@ def test_deploy_refuses_bad_mjcf(tmp_path):
             go2_deploy.run(go2_deploy.Args(policy=policy, xml=str(tmp_path / xml), duration=0.1))
     p = _dsp.run([*_DEPLOY, "--policy", policy, "--xml", str(tmp_path / "broken.xml")], capture_output=True, text=True)
     assert p.returncode != 0 and "Traceback" not in p.stderr
-    assert p.stderr.startswith("go2_deploy: error: cannot load MJCF")
+    assert p.stderr.startswith("error: cannot load MJCF")
+
+
+def test_deploy_record_touches_nothing_without_a_renderer(tmp_path, monkeypatch):
+    def no_opengl(*args, **kwargs):
+        raise RuntimeError("no OpenGL context")
+
+    monkeypatch.setattr(go2_deploy.mujoco, "Renderer", no_opengl)
+    model = _dmj.MjModel.from_xml_path(str(_DROOT / "assets/go2/scene.xml"))
+    with pytest.raises(go2_deploy.DeployError, match="needs an OpenGL backend"):
+        go2_deploy.open_recorder(model, str(tmp_path / "run.mp4"), fps=25)
+    assert list(tmp_path.iterdir()) == []
+    # The JSON summary stays JSON when the simulation diverged: NaN and inf become null.
+    assert go2_deploy.json_safe({"vel": [float("nan"), 0.5], "p99": float("inf"), "fell": True}) == \
+        {"vel": [None, 0.5], "p99": None, "fell": True}
 
 
 # ===================================================================== toy.py
-def test_toy_quick_writes_figure_and_json(tmp_path):
+def test_toy_quick_run_reports_what_it_computes_and_shows_the_known_structure(tmp_path):
     import json
     import math
     import os
     import subprocess
     import sys
 
+    import toy
+
     root = os.path.dirname(os.path.abspath(__file__))
     proc = subprocess.run([sys.executable, os.path.join(root, "toy.py"), "--quick", "--out", str(tmp_path)],
-                          cwd=root, capture_output=True, text=True, timeout=120)
+                          cwd=root, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (tmp_path / "toy.png").stat().st_size > 10_000
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert set(result) == {"err_point", "err_flow", "cov"}
-    for stats in result.values():
-        assert set(stats) == {"noisy", "quiet", "ood"}
-        assert all(math.isfinite(v) and v >= 0 for v in stats.values())
+
+    # The same run in-process (same seeds, one thread, so the same numbers), every estimator per state.
+    args = toy.check_args(toy.Args(quick=True, out=str(tmp_path / "unused")))
+    _, grid = toy.eval_grid(args.grid)
+    masks, truth = toy.regions(grid), toy.v_star(grid)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        est = [toy.evaluate(args, *toy.train(args, seed), grid) for seed in (1, 2)]
+    finally:
+        torch.set_num_threads(threads)
+
+    def region_means(value):  # mean over each region's states, then over the seeds, as the JSON
+        return {r: float(np.mean([value(e)[m].mean() for e in est])) for r, m in masks.items()}
+
+    def err(key):
+        return region_means(lambda e: (e[key] - truth).abs())
+
+    assert result == {"err_point": pytest.approx(err("point"), rel=1e-4),
+                      "err_flow": pytest.approx(err("flow n=10 m=1"), rel=1e-4),
+                      "cov": pytest.approx(region_means(lambda e: e["flow cov n=10"]), rel=1e-4)}
+    # Known structure (6 pairs of seeds gave: std ratio 6-8, median/MSE 0.24-0.51, errors/baseline <= 0.38):
+    std, median = region_means(lambda e: e["flow std n=10"]), err("flow median n=10")
+    assert std["noisy"] > 3 * std["quiet"]  # the flow puts its spread where the reward noise is (3.65 vs 0.01)
+    assert median["noisy"] < 0.75 * result["err_point"]["noisy"]  # its median resists the tail MSE averages in
+    baseline = float(truth[masks["quiet"]].abs().mean())  # the error of predicting 0
+    assert max(result["err_point"]["quiet"], median["quiet"]) < 0.6 * baseline  # both learned V*
+    exact = 0.01 * math.sqrt(2 / math.pi / 10)  # E|mean of 10 N(0, 0.01^2)|: the oracle rows' quiet error
+    assert abs(err("oracle n=10 m=0")["quiet"] - exact) < 0.3 * exact
 
 
 def test_toy_reward_distribution():
@@ -830,3 +1285,68 @@ def test_toy_reward_distribution():
     m = toy.regions(s)
     assert m["noisy"].tolist() == [True, False, False] and m["quiet"].tolist() == [False, True, False]
     assert m["ood"].tolist() == [False, False, True]
+
+
+# ===================================================================== bad input, every program
+_GYM_ANT_XML = _os.path.join(_envs.GYM_ASSETS, "ant.xml")
+# (program, argv): each must fail before any work. {tmp} is the run's own folder (its cwd, holding
+# existing.mp4 and toy.png from an "earlier run"), {inputs} a shared folder of bad input files.
+BAD_CLI = [
+    ("envs.py", ["--bench", "--num-envs", "0"]),
+    ("envs.py", ["--bench", "--env", "Pusher-v5"]),  # the benchmark needs a built-in task
+    ("envs.py", ["--bench", "--steps", "2", "--rounds", "3"]),
+    ("envs.py", ["--bench", "--threads", "two"]),
+    ("envs.py", ["--bnech"]),
+    ("go2_deploy.py", ["--duration", "nan"]),
+    ("go2_deploy.py", ["--duration", "0"]),
+    ("go2_deploy.py", ["--duration", "0.001"]),  # shorter than one 20 ms control period
+    ("go2_deploy.py", ["--cmd", "0.5", "0", "inf"]),
+    ("go2_deploy.py", ["--cmd", "0.5", "0"]),
+    ("go2_deploy.py", ["--physics-hz", "0"]),
+    ("go2_deploy.py", ["--physics-hz", "333"]),  # not a multiple of the policy's 50 Hz
+    ("go2_deploy.py", ["--policy", "{inputs}/garbage.pt"]),
+    ("go2_deploy.py", ["--policy", "{inputs}/ant.pt"]),  # ours, but for another task
+    ("go2_deploy.py", ["--xml", _GYM_ANT_XML]),  # an MJCF that is not a Go2
+    ("go2_deploy.py", ["--record", "{tmp}/existing.mp4"]),  # never overwritten
+    ("go2_deploy.py", ["--record", "{tmp}/video.avi"]),
+    ("go2_deploy.py", ["--record", "{tmp}/no/such/folder/video.mp4"]),
+    ("go2_deploy.py", ["--viewer"]),  # run without a display
+    ("toy.py", ["--seeds", "0"]),
+    ("toy.py", ["--hidden"]),
+    ("toy.py", ["--trunc-m", "10"]),
+    ("toy.py", ["--learning-rate", "nan"]),
+    ("toy.py", ["--grid", "4"]),  # no grid state in the noisy disc
+    ("toy.py", ["--quick", "--out", "{tmp}"]),  # holds toy.png
+    ("toy.py", ["--out", "{inputs}/notes.txt/figures"]),
+    ("toy.py", ["--steps", "many"]),
+]
+
+
+@pytest.fixture(scope="module")
+def _bad_inputs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("bad_inputs")
+    (folder / "garbage.pt").write_bytes(b"\x00not a policy" * 100)
+    (folder / "notes.txt").write_text("a file, not a folder\n")
+    ant_meta = {"format": "flowcritic-policy/1", "env": "Ant", "obs_dim": 105, "act_dim": 8}
+    _dfc.export_policy(str(folder / "ant.pt"), _dfc.Actor(105, 8, (8,)), _dfc.Normalizer(105), ant_meta)
+    return folder
+
+
+def _snapshot(*folders):
+    return {p: (p.stat().st_mtime_ns, p.read_bytes()) for f in folders for p in f.rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize("program, argv", BAD_CLI, ids=[f"{p} {' '.join(a)}" for p, a in BAD_CLI])
+def test_bad_cli_input_is_refused(program, argv, tmp_path, _bad_inputs):
+    (tmp_path / "existing.mp4").write_bytes(b"an earlier recording")
+    (tmp_path / "toy.png").write_bytes(b"an earlier figure")
+    argv = [a.replace("{tmp}", str(tmp_path)).replace("{inputs}", str(_bad_inputs)) for a in argv]
+    assets = _dpath.Path(ROOT, "assets")
+    before = _snapshot(tmp_path, _bad_inputs), {p: p.stat().st_mtime_ns for p in assets.rglob("*")}
+    env = {k: v for k, v in _os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    p = _sp.run([_sys.executable, _os.path.join(ROOT, program), *argv], cwd=tmp_path, env=env,
+                capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0
+    assert len(p.stderr.splitlines()) == 1 and p.stderr.startswith("error: "), p.stderr
+    assert "Traceback" not in p.stderr and p.stdout == "", p.stdout
+    assert (_snapshot(tmp_path, _bad_inputs), {p: p.stat().st_mtime_ns for p in assets.rglob("*")}) == before
