@@ -32,19 +32,24 @@ VARIANTS = {
     "no_truncation": ["--trunc-m", "0"],
     "table1": ["--preset", "paper"],
 }
-ABLATION_TASK = "Hopper"
+# HalfCheetah: where the first seeds showed the largest gap between FlowCritic and PPO
+ABLATION_TASK = "HalfCheetah"
+ABLATIONS = ("no_vclip", "no_truncation", "no_cov_weight")
 
 
 PARTS = ("main", "baselines", "ablations", "table1")
 
 
 def grid(tasks, seeds_main, seeds_base, parts=PARTS):
-    """(env, critic, variant, seed) in the order they run: flow and mse on every task and seed first."""
+    """(env, critic, variant, seed) in the order they run: flow and mse on every task and seed first,
+    except that the first seed of the ablations runs right after the first seed of flow and mse (it is
+    what says why FlowCritic loses where it does)."""
+    abl = lambda seeds: [(ABLATION_TASK, "flow", v, s) for s in seeds for v in ABLATIONS if ABLATION_TASK in tasks]
+    main = lambda seeds: [(t, c, "cpu", s) for s in seeds for t in tasks for c in ("flow", "mse")]
     jobs = {
-        "main": [(t, c, "cpu", s) for s in seeds_main for t in tasks for c in ("flow", "mse")],
+        "main": main(seeds_main[:1]) + (abl(seeds_base[:1]) if "ablations" in parts else []) + main(seeds_main[1:]),
         "baselines": [(t, c, "cpu", s) for s in seeds_base for t in tasks for c in ("avc", "cve", "qd")],
-        "ablations": [(ABLATION_TASK, "flow", v, s) for s in seeds_base
-                      for v in ("no_cov_weight", "no_vclip", "no_truncation") if ABLATION_TASK in tasks],
+        "ablations": abl(seeds_base[1:]) if "main" in parts else abl(seeds_base),
         "table1": [(t, c, "table1", s) for s in seeds_base for t in tasks[:2] for c in ("flow", "mse")],
     }
     return [j for p in parts for j in jobs[p]]
@@ -216,8 +221,8 @@ def plot_ablations(rows, path, task=ABLATION_TASK):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    order = [("cpu", "flow", "FlowCritic"), ("no_cov_weight", "flow", "w/o CoV weight"),
-             ("no_vclip", "flow", "w/o velocity clip"), ("no_truncation", "flow", "w/o truncation"), ("cpu", "mse", "PPO")]
+    order = [("cpu", "flow", "FlowCritic"), ("no_vclip", "flow", "w/o velocity clip"),
+             ("no_truncation", "flow", "w/o truncation"), ("no_cov_weight", "flow", "w/o CoV weight"), ("cpu", "mse", "PPO")]
     vals = [[float(r["eval_return"]) for r in rows if r["env"] == task and r["variant"] == v and r["critic"] == c
              and int(r["seed"]) <= 3 and r["eval_return"] not in ("", "None")] for v, c, _ in order]
     if sum(map(len, vals[1:4])) == 0:
