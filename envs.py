@@ -2,6 +2,7 @@
 
     envs = make("Ant", num_envs=1024, seed=0)   # built-in: Ant, Humanoid, HalfCheetah, Hopper, Walker2d
     envs = make("Pusher-v5", num_envs=8)        # any other Gymnasium id runs through Gymnasium's vector env
+    envs = make("Go2", 64, randomize=False)     # a task's settings as options; bad ones raise ValueError first
     python envs.py --bench --env Ant --num-envs 1024
 
 The built-in tasks reproduce Gymnasium's <Name>-v5 at default arguments (same XML from the installed
@@ -11,7 +12,10 @@ test_flowcritic.py checks this step by step against Gymnasium. CPU only, no rend
 import argparse
 import ctypes
 import glob
+import inspect
+import numbers
 import os
+import sys
 import time
 
 import gymnasium as gym
@@ -93,6 +97,23 @@ class Batch:
         buf.owner = self  # the batch owns the memory: keep it alive while any view is
         return np.frombuffer(buf, dtype=dtype).reshape(shape)
 
+    def owns(self, x):
+        """Whether x is a view of this batch's memory (which close() frees)."""
+        while isinstance(x, np.ndarray):
+            x = x.base
+        return getattr(x, "owner", None) is self
+
+    @property
+    def closed(self):
+        return not getattr(self, "_b", None)
+
+    @property
+    def handle(self):
+        # The C API on a deleted batch kills the process: refuse here instead.
+        if self.closed:
+            raise RuntimeError("MuJoCo batch is closed")
+        return self._b
+
     def bind(self, name):
         """A state field as a writable (N, ...) view of the state rows, else a read-only derived field."""
         shape = np.shape(getattr(self._data, name))
@@ -102,11 +123,11 @@ class Batch:
                       "xfrc_applied": mujoco.mjtState.mjSTATE_XFRC_APPLIED, "time": mujoco.mjtState.mjSTATE_TIME}
         if name in components:
             size = ctypes.c_int()
-            ptr = self.lib.mjb_stateComponent(self._b, int(components[name]), ctypes.byref(size))
-            offset = (ptr - self.lib.mjb_state(self._b)) // 8
+            ptr = self.lib.mjb_stateComponent(self.handle, int(components[name]), ctypes.byref(size))
+            offset = (ptr - self.lib.mjb_state(self.handle)) // 8
             return self.state[:, offset:offset + size.value].reshape((self.num_envs,) + shape)
         size, elem = ctypes.c_int(), ctypes.c_int()
-        ptr = self.lib.mjb_output(self._b, name.encode(), ctypes.byref(size), ctypes.byref(elem))
+        ptr = self.lib.mjb_output(self.handle, name.encode(), ctypes.byref(size), ctypes.byref(elem))
         if not ptr:
             raise ValueError(f"{name} is not an mjData field the batch can output")
         out = self._array(ptr, np.asarray(getattr(self._data, name)).dtype, (self.num_envs,) + shape)
@@ -116,7 +137,7 @@ class Batch:
     def expand(self, name):
         """Per-env values of an MjModel field, (N, ...), writable; call set_const() after mass/inertia edits."""
         size, elem = ctypes.c_int(), ctypes.c_int()
-        ptr = self.lib.mjb_expand(self._b, name.encode(), ctypes.byref(size), ctypes.byref(elem))
+        ptr = self.lib.mjb_expand(self.handle, name.encode(), ctypes.byref(size), ctypes.byref(elem))
         if not ptr:
             raise ValueError(f"{name} is not an MjModel field the batch can expand")
         template = np.asarray(getattr(self.model, name))
@@ -134,7 +155,7 @@ class Batch:
     def _check(self, nfail):
         if nfail:
             bad = np.flatnonzero(self.status)
-            message = self.lib.mjb_error(self._b, int(bad[0])).decode()
+            message = self.lib.mjb_error(self.handle, int(bad[0])).decode()
             raise RuntimeError(f"MuJoCo failed in envs {bad[:10].tolist()}: {message}")
 
     def step(self, nstep, ids=None):
@@ -142,33 +163,89 @@ class Batch:
         if nstep < 1:
             raise ValueError("nstep must be positive")
         ptr, n, _keep = self._ids(ids)
-        return self.lib.mjb_step(self._b, ptr, n, nstep, int(mujoco.mjtStage.mjSTAGE_NONE))
+        return self.lib.mjb_step(self.handle, ptr, n, nstep, int(mujoco.mjtStage.mjSTAGE_NONE))
 
     def rne_post_constraint(self, ids=None):
         ptr, n, _keep = self._ids(ids)
-        self._check(self.lib.mjb_apply(self._b, ptr, n, self._rne_post, None, 0))
+        self._check(self.lib.mjb_apply(self.handle, ptr, n, self._rne_post, None, 0))
         # A call with no stages only copies the derived fields out, which mjb_apply does not.
-        self._check(self.lib.mjb_forward(self._b, ptr, n, int(mujoco.mjtStage.mjSTAGE_NONE)))
+        self._check(self.lib.mjb_forward(self.handle, ptr, n, int(mujoco.mjtStage.mjSTAGE_NONE)))
 
     def forward(self, ids=None):
         ptr, n, _keep = self._ids(ids)
-        self._check(self.lib.mjb_forward(self._b, ptr, n, int(mujoco.mjtStage.mjSTAGE_ACC)))
+        self._check(self.lib.mjb_forward(self.handle, ptr, n, int(mujoco.mjtStage.mjSTAGE_ACC)))
 
     def reset(self, ids=None):
         """mj_resetData, without mj_forward: the caller writes the new state, then calls forward()."""
         ptr, n, _keep = self._ids(ids)
-        self._check(self.lib.mjb_reset(self._b, ptr, n, None, int(mujoco.mjtStage.mjSTAGE_NONE)))
+        self._check(self.lib.mjb_reset(self.handle, ptr, n, None, int(mujoco.mjtStage.mjSTAGE_NONE)))
 
     def set_const(self, ids=None):
         ptr, n, _keep = self._ids(ids)
-        self._check(self.lib.mjb_setConst(self._b, ptr, n))
+        self._check(self.lib.mjb_setConst(self.handle, ptr, n))
 
     def close(self):
-        if getattr(self, "_b", None):
+        if not self.closed:
+            for name in ("state", "warning", "status"):  # views of the memory freed below
+                self.__dict__.pop(name, None)
             self.lib.mjb_deleteBatch(self._b)
             self._b = None
 
     __del__ = close
+
+
+# ---------------------------------------------------------------- argument checks (ValueError, one line)
+def _number(v, integer=False):
+    return isinstance(v, numbers.Integral if integer else numbers.Real) and not isinstance(v, bool) and v == v
+
+
+def _check_common(where, num_envs, seed, device):
+    for name, value, low in (("num_envs", num_envs, 1), ("seed", seed, 0)):
+        if not (_number(value, integer=True) and value >= low):
+            raise ValueError(f"{where}: {name} must be an integer >= {low}, got {value!r}")
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"{where}: {device!r} is not a torch device") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"{where}: device {device} requested, but CUDA is not available")
+
+
+def _option(where, key, value, default):
+    """value as the task stores it, if it is of the default's kind (a bool only a bool, numbers not NaN)."""
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+        kind = "true or false"
+    elif isinstance(default, int):
+        if _number(value, integer=True):
+            return int(value)
+        kind = "an integer"
+    elif isinstance(default, float):
+        if _number(value):
+            return float(value)
+        kind = "a number"
+    elif isinstance(default, str):
+        if isinstance(value, str):
+            return value
+        kind = "a string"
+    elif isinstance(default, dict):
+        if isinstance(value, dict) and set(value) <= set(default) and all(map(_number, value.values())):
+            return {k: float(v) for k, v in value.items()}
+        kind = f"a dict of numbers with keys from {', '.join(default)}"
+    else:  # a tuple or 1-D array of numbers
+        if isinstance(value, (tuple, list, np.ndarray)) and len(value) == len(default) and all(map(_number, value)):
+            return tuple(map(float, value)) if isinstance(default, tuple) else np.array(value, dtype=float)
+        kind = f"{len(default)} numbers"
+    raise ValueError(f"{where}: {key} must be {kind}, got {value!r}")
+
+
+def _state_rows(where, name, x, shape):
+    """x (tensor or array) as float64 numpy of exactly `shape`: a wrong shape is an error, not reshaped."""
+    x = np.asarray(torch.as_tensor(x).cpu(), dtype=np.float64)
+    if x.shape != tuple(shape):
+        raise ValueError(f"{where}: {name} must have shape {tuple(shape)}, got {x.shape}")
+    return x
 
 
 # ---------------------------------------------------------------- batched env base
@@ -188,6 +265,10 @@ class MujocoVecEnv:
     (domain randomisation) are `self.batch.expand("geom_friction")` and the like. Rows that go
     unstable (MuJoCo's divergence warnings, non-finite values) end as truncated with their last valid
     observation as final_obs and zero reward, start a new episode, and are counted in info["unstable"].
+
+    Every public setting of a task (a class attribute: frame_skip, reset_noise_scale, ...) is also a
+    keyword option, checked against the default's type. After close() every method and state view
+    raises RuntimeError.
     """
 
     xml: str = ""
@@ -196,8 +277,33 @@ class MujocoVecEnv:
     fields: tuple = ()  # derived mjData fields the task reads, beyond the state (qpos, qvel, ctrl)
     post_constraint: bool = False  # mj_rnePostConstraint after each step (cfrc_ext), as Gymnasium does
     num_threads: int = os.cpu_count() or 1
+    positive_options = ("frame_skip", "max_episode_steps", "num_threads")
 
-    def __init__(self, num_envs, seed=0, device="cpu"):
+    @classmethod
+    def option_names(cls):
+        return sorted(k for k in dir(cls) if not k.startswith("_") and k not in ("fields", "positive_options")
+                      and not callable(getattr(cls, k)) and not isinstance(getattr(cls, k), property))
+
+    @classmethod
+    def check_args(cls, num_envs, seed=0, device="cpu", **options):
+        """The options as the task stores them; ValueError (one line) on anything it cannot run with."""
+        where = cls.__name__
+        _check_common(where, num_envs, seed, device)
+        valid = cls.option_names()
+        unknown = sorted(set(options) - set(valid))
+        if unknown:
+            raise ValueError(f"{where}: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
+        options = {k: _option(where, k, v, getattr(cls, k)) for k, v in options.items()}
+        for k in cls.positive_options:
+            if options.get(k, getattr(cls, k)) < 1:
+                raise ValueError(f"{where}: {k} must be >= 1, got {options[k]}")
+        if "xml" in options and not os.path.isfile(options["xml"]):
+            raise ValueError(f"{where}: xml {options['xml']!r} is not a file")
+        return options
+
+    def __init__(self, num_envs, seed=0, device="cpu", **options):
+        for k, v in self.check_args(num_envs, seed, device, **options).items():
+            setattr(self, k, v)
         self.name = type(self).__name__
         self.num_envs, self.device = num_envs, torch.device(device)
         self.model = self.load_model()
@@ -286,17 +392,30 @@ class MujocoVecEnv:
         self._critic_obs = self._obs if shared else self.critic_observation()
         return self._obs, self._critic_obs
 
+    def _check_open(self):
+        if self.batch.closed:
+            raise RuntimeError(f"{self.name} is closed")
+
+    def __getattr__(self, name):
+        # Only reached for missing attributes: the state views that close() dropped with the memory.
+        if name in self.__dict__.get("_dropped", ()):
+            raise RuntimeError(f"{self.__dict__['name']} is closed")
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
     def reset(self):
+        self._check_open()
         self._reset_rows(np.arange(self.num_envs))
         return self._t(self._observe()[0])
 
     def critic_obs(self):
+        self._check_open()
         return self._t(self._critic_obs)
 
     def set_state(self, qpos, qvel):
         """Like Gymnasium's MujocoEnv.set_state for every env (qpos [N, nq], qvel [N, nv], then mj_forward)."""
-        self.qpos[:] = np.asarray(torch.as_tensor(qpos).cpu(), dtype=np.float64).reshape(self.qpos.shape)
-        self.qvel[:] = np.asarray(torch.as_tensor(qvel).cpu(), dtype=np.float64).reshape(self.qvel.shape)
+        self._check_open()
+        self.qpos[:] = _state_rows(self.name, "qpos", qpos, self.qpos.shape)
+        self.qvel[:] = _state_rows(self.name, "qvel", qvel, self.qvel.shape)
         self.batch.warning[:] = 0
         self.batch.forward()
         bad = np.flatnonzero(self.batch.warning[:, UNSTABLE_WARNINGS].any(1))
@@ -315,6 +434,7 @@ class MujocoVecEnv:
         return a
 
     def step(self, actions):
+        self._check_open()
         action = np.clip(self._check_action(actions), self._low, self._high)
         last_obs, last_critic_obs = self._obs, self._critic_obs
         before = self.pre_step()
@@ -351,7 +471,11 @@ class MujocoVecEnv:
         return self._t(obs), self._t(reward), self._t(terminated, torch.bool), self._t(truncated, torch.bool), info
 
     def close(self):
-        self.batch.close()
+        if "batch" in vars(self) and not self.batch.closed:
+            self._dropped = [k for k, v in vars(self).items() if self.batch.owns(v)]
+            for k in self._dropped:
+                delattr(self, k)
+            self.batch.close()
 
 
 # ---------------------------------------------------------------- Gymnasium v5 tasks
@@ -504,7 +628,30 @@ class Walker2d(Hopper):
 class GymnasiumVecEnv:
     """Any registered Gymnasium id behind the same batched torch interface (SyncVectorEnv, same-step reset)."""
 
+    @staticmethod
+    def check_args(name, num_envs, seed=0, device="cpu", **kwargs):
+        """kwargs, if the env's constructor (or gymnasium.make) takes them; bool parameters only as bools."""
+        _check_common(name, num_envs, seed, device)
+        entry = gym.spec(name).entry_point
+        creator = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+        params, takes_any = {"max_episode_steps": None, "disable_env_checker": None}, True  # gymnasium.make's
+        for init in [c.__init__ for c in creator.__mro__] if isinstance(creator, type) else [creator]:
+            sig = inspect.signature(init).parameters.values()  # **kwargs go on to the base class's __init__
+            params.update({p.name: p.default for p in sig if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+                           and p.name not in params and p.name != "self"})
+            takes_any = any(p.kind == p.VAR_KEYWORD for p in sig)
+            if not takes_any:
+                break
+        unknown = sorted(set(kwargs) - set(params))
+        if unknown and not takes_any:
+            raise ValueError(f"{name}: unknown keyword {', '.join(unknown)}; valid: {', '.join(sorted(params))}")
+        for k, v in kwargs.items():
+            if isinstance(params.get(k), bool):
+                _option(name, k, v, params[k])
+        return kwargs
+
     def __init__(self, name, num_envs, seed=0, device="cpu", **kwargs):
+        self.check_args(name, num_envs, seed, device, **kwargs)
         self.name, self.num_envs, self.device = name, num_envs, torch.device(device)
         self.envs = gym.vector.SyncVectorEnv([lambda: gym.make(name, **kwargs) for _ in range(num_envs)],
                                              autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
@@ -525,7 +672,12 @@ class GymnasiumVecEnv:
     def _t(self, x, dtype=torch.float32):
         return torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)
 
+    def _check_open(self):
+        if self.envs.closed:
+            raise RuntimeError(f"{self.name} is closed")
+
     def reset(self):
+        self._check_open()
         obs, _ = self.envs.reset(seed=None if self._seeded else self.seed)
         self._seeded = True
         self.ep_return[:] = 0.0
@@ -534,18 +686,25 @@ class GymnasiumVecEnv:
         return self._obs
 
     def critic_obs(self):
+        self._check_open()
         return self._obs
 
     def set_state(self, qpos, qvel):
-        qpos, qvel = np.asarray(torch.as_tensor(qpos).cpu()), np.asarray(torch.as_tensor(qvel).cpu())
+        self._check_open()
+        model = getattr(self.envs.envs[0].unwrapped, "model", None)
+        if not isinstance(model, mujoco.MjModel):
+            raise ValueError(f"{self.name}: set_state needs a MuJoCo env")
+        qpos = _state_rows(self.name, "qpos", qpos, (self.num_envs, model.nq))
+        qvel = _state_rows(self.name, "qvel", qvel, (self.num_envs, model.nv))
         obs = []
         for i, env in enumerate(self.envs.envs):
-            env.unwrapped.set_state(qpos[i].astype(np.float64), qvel[i].astype(np.float64))
+            env.unwrapped.set_state(qpos[i], qvel[i])
             obs.append(env.unwrapped._get_obs())
         self._obs = self._t(np.stack(obs))
         return self._obs
 
     def step(self, actions):
+        self._check_open()
         a = actions.detach().cpu().numpy() if isinstance(actions, torch.Tensor) else np.asarray(actions)
         if a.shape != (self.num_envs, self.act_dim):
             raise ValueError(f"{self.name}: actions must have shape ({self.num_envs}, {self.act_dim}), got {a.shape}")
@@ -574,28 +733,73 @@ class GymnasiumVecEnv:
         return {}
 
     def close(self):
-        self.envs.close()
+        if not self.envs.closed:
+            self.envs.close()
 
 
 # Built-in tasks by name; later sections add theirs (TASKS["Go2..."] = ...).
 TASKS = {"Ant": Ant, "Humanoid": Humanoid, "HalfCheetah": HalfCheetah, "Hopper": Hopper, "Walker2d": Walker2d}
 
 
+def _unknown_env(name):
+    return ValueError(f"unknown env {name!r}; valid names: built-in {sorted(TASKS)} "
+                      f"or any registered Gymnasium id, e.g. 'InvertedPendulum-v5', 'Pusher-v5'")
+
+
 def make(name, num_envs, seed=0, device="cpu", **kwargs):
     """Batched env: a built-in task from TASKS, or any registered Gymnasium id through Gymnasium's vector env.
 
-    kwargs go to the task class, or to gymnasium.make for a Gymnasium id. "Ant-v5" (not "Ant") is
-    Gymnasium's own implementation, for comparisons.
+    kwargs go to the task class (its options), or to gymnasium.make for a Gymnasium id. "Ant-v5" (not
+    "Ant") is Gymnasium's own implementation, for comparisons. Bad arguments raise ValueError first.
     """
-    if name in TASKS:
+    if isinstance(name, str) and name in TASKS:
         return TASKS[name](num_envs, seed=seed, device=device, **kwargs)
-    if name in gym.registry:
+    if isinstance(name, str) and name in gym.registry:
         return GymnasiumVecEnv(name, num_envs, seed=seed, device=device, **kwargs)
-    raise ValueError(f"unknown env {name!r}; valid names: built-in {sorted(TASKS)} "
-                     f"or any registered Gymnasium id, e.g. 'InvertedPendulum-v5', 'Pusher-v5'")
+    raise _unknown_env(name)
+
+
+def check_make(name, num_envs, seed=0, device="cpu", **kwargs):
+    """The checks make() starts with, without building anything: ValueError (one line) on bad arguments."""
+    if isinstance(name, str) and name in TASKS:
+        TASKS[name].check_args(num_envs, seed, device, **kwargs)
+    elif isinstance(name, str) and name in gym.registry:
+        GymnasiumVecEnv.check_args(name, num_envs, seed, device, **kwargs)
+    else:
+        raise _unknown_env(name)
 
 
 # ---------------------------------------------------------------- benchmark
+def rollout_state(env):
+    """The batch's state rows (mjSTATE_INTEGRATION) as mujoco.rollout's full-physics state rows."""
+    scratch, spec = mujoco.MjData(env.model), mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.empty((env.num_envs, mujoco.mj_stateSize(env.model, spec)))
+    for i in range(env.num_envs):
+        mujoco.mj_setState(env.model, scratch, env.batch.state[i], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_getState(env.model, scratch, state[i], spec)
+    return state
+
+
+def rollout_limit(env, threads):
+    """Bare mujoco.rollout from the env's current states, same model and frame skip: physics only (no
+    observation, reward, reset or mj_rnePostConstraint), the C limit the benchmark compares against.
+    Returns step(ctrl [N, nu]) -> the full-physics states after one control step, and the thread pool."""
+    from mujoco import rollout
+
+    model, fs, n = env.model, env.frame_skip, env.num_envs
+    state = rollout_state(env)
+    pool, datas = rollout.Rollout(nthread=threads), [mujoco.MjData(model) for _ in range(threads)]
+    out, sens = np.empty((n, fs, state.shape[1])), np.empty((n, fs, model.nsensordata))
+
+    def step(ctrl):
+        pool.rollout([model] * n, datas, state, np.repeat(ctrl[:, None], fs, axis=1), nstep=fs, state=out,
+                     sensordata=sens, skip_checks=True, initial_warmstart=None, chunk_size=max(1, n // (threads * 10)))
+        state[:] = out[:, -1]
+        return state
+
+    return step, pool
+
+
 def bench(env_name, num_envs, steps, gym_envs, threads, rounds=5):
     """Steps/s of this module vs bare mujoco.rollout (the C limit) vs Gymnasium's SyncVectorEnv.
 
@@ -603,38 +807,24 @@ def bench(env_name, num_envs, steps, gym_envs, threads, rounds=5):
     skips everything but physics: no observation, reward, reset or mj_rnePostConstraint). The three
     run in interleaved rounds, so load from other processes hits them alike; each figure is its total
     env steps over its total time. Also printed: steps per CPU-second, which load affects less.
+    Returns one dict per implementation: envs, env_steps timed, steps_per_s, steps_per_cpu_s.
     """
-    from mujoco import rollout
-
-    cls = TASKS[env_name]
-    default_threads, cls.num_threads = cls.num_threads, threads
-    env = make(env_name, num_envs)
-    cls.num_threads = default_threads
+    env = make(env_name, num_envs, num_threads=threads)
     env.reset()
     lo, hi = env.action_low, env.action_high
 
     def run_envs(n):
         for _ in range(n):
             env.step(lo + (hi - lo) * torch.rand(num_envs, env.act_dim))
+        return n * num_envs
 
-    model, fs = env.model, env.frame_skip
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    state = np.empty((num_envs, mujoco.mj_stateSize(model, spec)))
-    scratch = mujoco.MjData(model)
-    for i in range(num_envs):
-        mujoco.mj_setState(model, scratch, env.batch.state[i], mujoco.mjtState.mjSTATE_INTEGRATION)
-        mujoco.mj_getState(model, scratch, state[i], spec)
-    pool = rollout.Rollout(nthread=threads)
-    datas, models = [mujoco.MjData(model) for _ in range(threads)], [model] * num_envs
-    out, sens = np.empty((num_envs, fs, state.shape[1])), np.empty((num_envs, fs, model.nsensordata))
-    rng, (ctrl_lo, ctrl_hi) = np.random.default_rng(0), model.actuator_ctrlrange.T
+    step_limit, pool = rollout_limit(env, threads)
+    rng, (ctrl_lo, ctrl_hi) = np.random.default_rng(0), env.model.actuator_ctrlrange.T
 
     def run_rollout(n):
         for _ in range(n):
-            ctrl = np.repeat(rng.uniform(ctrl_lo, ctrl_hi, (num_envs, 1, model.nu)), fs, axis=1)
-            pool.rollout(models, datas, state, ctrl, nstep=fs, state=out, sensordata=sens, skip_checks=True,
-                         initial_warmstart=None, chunk_size=max(1, num_envs // (threads * 10)))
-            state[:] = out[:, -1]
+            step_limit(rng.uniform(ctrl_lo, ctrl_hi, (num_envs, env.model.nu)))
+        return n * num_envs
 
     runs = [("envs.py (this module)", num_envs, run_envs, steps),
             (f"bare mujoco.rollout, {threads} threads (limit)", num_envs, run_rollout, steps)]
@@ -646,45 +836,62 @@ def bench(env_name, num_envs, steps, gym_envs, threads, rounds=5):
         def run_gym(n):
             for _ in range(n):
                 genv.step(genv.action_space.sample())
+            return n * gym_envs
 
         # about a quarter of the others' env steps, so that it takes a similar time
         runs.append(("gymnasium SyncVectorEnv", gym_envs, run_gym, max(rounds, steps * num_envs // (4 * gym_envs))))
 
-    wall, cpu = [0.0] * len(runs), [0.0] * len(runs)
+    wall, cpu, done = [0.0] * len(runs), [0.0] * len(runs), [0] * len(runs)
     for _, _, fn, n in runs:
         fn(max(1, n // (2 * rounds)))  # warm-up
     for _ in range(rounds):
         for k, (_, _, fn, n) in enumerate(runs):
             t0, c0 = time.perf_counter(), time.process_time()
-            fn(n // rounds)
+            done[k] += fn(n // rounds)
             wall[k] += time.perf_counter() - t0
             cpu[k] += time.process_time() - c0
-    sps = [n_envs * (n // rounds) * rounds / t for (_, n_envs, _, n), t in zip(runs, wall)]
-    cps = [n_envs * (n // rounds) * rounds / t for (_, n_envs, _, n), t in zip(runs, cpu)]
     env.close(), pool.close()
     if genv is not None:
         genv.close()
+    rows = [{"implementation": label, "envs": n_envs, "env_steps": done[k], "steps_per_s": done[k] / wall[k],
+             "steps_per_cpu_s": done[k] / max(cpu[k], 1e-9)} for k, (label, n_envs, _, _) in enumerate(runs)]
 
-    print(f"\n{env_name}: {num_envs} envs, frame_skip {fs}, {threads} threads, {rounds} interleaved rounds, "
-          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs\n")
+    print(f"\n{env_name}: {num_envs} envs, frame_skip {env.frame_skip}, {threads} threads, {rounds} interleaved "
+          f"rounds, load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs\n")
     print("| implementation | envs | steps/s | vs rollout limit | vs SyncVectorEnv | steps per CPU-second |")
     print("|---|---:|---:|---:|---:|---:|")
-    for k, (label, n_envs, _, _) in enumerate(runs):
-        vs_sync = f"{sps[k] / sps[2]:.2f}x" if len(runs) > 2 else "-"
-        print(f"| {label} | {n_envs} | {sps[k]:,.0f} | {sps[k] / sps[1]:.2f}x | {vs_sync} | {cps[k]:,.0f} |")
-    return sps
+    sps = [r["steps_per_s"] for r in rows]
+    for r in rows:
+        vs_sync = f"{r['steps_per_s'] / sps[2]:.2f}x" if len(rows) > 2 else "-"
+        print(f"| {r['implementation']} | {r['envs']} | {r['steps_per_s']:,.0f} | {r['steps_per_s'] / sps[1]:.2f}x "
+              f"| {vs_sync} | {r['steps_per_cpu_s']:,.0f} |")
+    return rows
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse would print its usage block too: bad input gets one line
+        sys.exit(f"error: {message}")
+
+
+def positive_int(text):
+    if int(text) < 1:  # int() raising ValueError gives argparse's "invalid positive_int value"
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
+    return int(text)
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bench", action="store_true", help="run the throughput benchmark")
-    p.add_argument("--env", default="Ant", help="built-in task name")
-    p.add_argument("--num-envs", type=int, default=1024)
-    p.add_argument("--steps", type=int, default=50, help="batched steps timed per implementation")
-    p.add_argument("--gym-envs", type=int, default=16, help="envs in Gymnasium's SyncVectorEnv")
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="threads for the rollout limit")
-    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--env", default="Ant", choices=list(TASKS), help="built-in task name")
+    p.add_argument("--num-envs", type=positive_int, default=1024)
+    p.add_argument("--steps", type=positive_int, default=50, help="batched steps timed per implementation")
+    p.add_argument("--gym-envs", type=positive_int, default=16, help="envs in Gymnasium's SyncVectorEnv")
+    p.add_argument("--threads", type=positive_int, default=os.cpu_count() or 1,
+                   help="threads for MuJoCo's batch and the rollout limit")
+    p.add_argument("--rounds", type=positive_int, default=5, help="interleaved timing rounds; each times steps/rounds")
     args = p.parse_args()
+    if args.steps < args.rounds:
+        p.error(f"--steps {args.steps} is less than --rounds {args.rounds} (each round times steps / rounds)")
     if args.bench:
         bench(args.env, args.num_envs, args.steps, args.gym_envs, args.threads, args.rounds)
     else:
@@ -768,7 +975,7 @@ def reward_base_height(height, target=0.28):
 
 
 class Go2(MujocoVecEnv):
-    """Go2 velocity tracking on flat ground. Any class attribute below is also a keyword option, e.g.
+    """Go2 velocity tracking on flat ground. Any setting below is also a keyword option, e.g.
     envs.make("Go2", n, noise=False, randomize=False) for deterministic tests and deploy parity:
     noise switches the observation noise, randomize the per-episode friction, added base mass, motor
     strength and the pushes. Critic observation: the noise-free policy observation, then base linear
@@ -793,11 +1000,10 @@ class Go2(MujocoVecEnv):
     friction_range, added_mass_range, motor_strength_range = (0.5, 1.25), (-1.0, 1.0), (0.9, 1.1)
     push_interval_steps, push_velocity = 750, 1.0
 
+    positive_options = MujocoVecEnv.positive_options + ("command_resample_steps", "push_interval_steps")
+
     def __init__(self, num_envs, seed=0, device="cpu", **options):
-        for k, v in options.items():
-            if not hasattr(type(self), k):
-                raise TypeError(f"{type(self).__name__}: unknown option {k!r}")
-            setattr(self, k, v)
+        self.check_args(num_envs, seed, device, **options)  # before the buffers below are sized
         self.rng = np.random.default_rng(seed)
         n = num_envs
         self.commands, self.origin = np.zeros((n, 3)), np.zeros((n, 3))
@@ -805,7 +1011,7 @@ class Go2(MujocoVecEnv):
         self.air_time, self.last_contact = np.zeros((n, 4)), np.zeros((n, 4), dtype=bool)
         self.first_contact = np.zeros((n, 4), dtype=bool)
         self.friction, self.added_mass, self.motor_strength = np.ones(n), np.zeros(n), np.ones(n)
-        super().__init__(num_envs, seed=seed, device=device)
+        super().__init__(num_envs, seed=seed, device=device, **options)
 
         m = self.model
         self.torque_limits = m.actuator_ctrlrange[:, 1].copy()
@@ -1060,9 +1266,16 @@ class Go2Stairs(Go2):
     height_map_res = 0.02
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
-        top = options.get("init_max_level", self.init_max_level)
-        self.level = np.random.default_rng(seed + 1).integers(0, top + 1, num_envs)
         super().__init__(num_envs, seed=seed, device=device, **options)
+        self.level = np.random.default_rng(seed + 1).integers(0, self.init_max_level + 1, num_envs)
+
+    @classmethod
+    def check_args(cls, num_envs, seed=0, device="cpu", **options):
+        options = super().check_args(num_envs, seed, device, **options)
+        if not 0 <= options.get("init_max_level", cls.init_max_level) < STAIRS_LEVELS:
+            raise ValueError(f"Go2Stairs: init_max_level must be in [0, {STAIRS_LEVELS - 1}], "
+                             f"got {options['init_max_level']}")
+        return options
 
     def load_model(self):
         model = super().load_model()

@@ -12,6 +12,8 @@ so any Go2 MJCF with torque (`motor`) actuators works. Physics and PD run at PHY
 rate it was trained for. The base velocity in the summary is read from the simulator, for evaluation only.
 Not modelled: sensor noise and latency, motor dynamics; the fall check takes the floor to be at z = 0.
 """
+import contextlib
+import io
 import json
 import math
 import os
@@ -64,7 +66,7 @@ class Args:
     viewer: bool = False
     """open the passive MuJoCo viewer"""
     record: str | None = None
-    """write an mp4 of the run (needs an OpenGL backend, e.g. MUJOCO_GL=egl)"""
+    """write an mp4 of the run to this new file (needs imageio-ffmpeg and an OpenGL backend, e.g. MUJOCO_GL=egl)"""
     physics_hz: int = PHYSICS_HZ
     """physics and PD rate; a multiple of the policy's control rate"""
 
@@ -82,6 +84,62 @@ def lock_memory():
 
 class DeployError(Exception):
     """Bad input: reported as one line on stderr, exit status 1."""
+
+
+def parse_args(argv=None):
+    """tyro's parser, with a parse error as one line (a DeployError) instead of tyro's box of help text."""
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            args = tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        if e.code in (0, None):  # --help
+            raise
+        lines = [line.strip(" │╭╮╰╯─") for line in err.getvalue().splitlines()[1:]]
+        message = " ".join(lines[:lines.index("")] if "" in lines else lines) or "bad command line"
+        raise DeployError(message.removeprefix("Error parsing "))
+    sys.stderr.write(err.getvalue())
+    return args
+
+
+def check_args(args):
+    """The command line against its meaning, before anything is loaded, opened or written."""
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise DeployError(f"--duration must be a positive, finite number of seconds, got {args.duration}")
+    if args.cmd is not None and not all(map(math.isfinite, args.cmd)):
+        raise DeployError(f"--cmd must be three finite numbers (vx vy wz), got {' '.join(map(str, args.cmd))}")
+    if args.physics_hz < 1:
+        raise DeployError(f"--physics-hz must be a positive rate, got {args.physics_hz}")
+    if not Path(args.policy).is_file():
+        raise DeployError(f"policy file not found: {args.policy}")
+    if not Path(args.xml).is_file():
+        raise DeployError(f"cannot load MJCF {args.xml}: no such file")
+    headless = sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if args.viewer and headless:
+        raise DeployError("--viewer needs a display (DISPLAY or WAYLAND_DISPLAY); headless, use --record")
+    if args.record:
+        path = Path(args.record)
+        if path.suffix.lower() != ".mp4":
+            raise DeployError(f"--record writes an mp4 video: name the file *.mp4, got {args.record}")
+        if path.exists():
+            raise DeployError(f"--record {args.record} already exists and is not overwritten; choose another name")
+        if not path.parent.is_dir() or not os.access(path.parent, os.W_OK):
+            raise DeployError(f"--record {args.record}: folder {path.parent} does not exist or is not writable")
+        try:
+            import imageio_ffmpeg  # noqa: F401  (imageio's mp4 writer)
+        except ImportError:
+            raise DeployError("--record needs imageio-ffmpeg for mp4 (pip install imageio-ffmpeg)") from None
+
+
+def json_safe(x):
+    """NaN and inf as null: json.dumps would write NaN, which is not JSON."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    return x
 
 
 def load_policy(path):
@@ -300,8 +358,6 @@ def command_schedule(args, control_dt):
     else:
         script = list(DEFAULT_SCRIPT)
     duration = sum(s for _, s in script) if args.duration is None else args.duration
-    if not duration > 0 or not np.all(np.isfinite([c for cmd, _ in script for c in cmd])):
-        raise DeployError("--duration must be positive and --cmd finite")
     segments, t = [], 0.0
     for i, (cmd, seconds) in enumerate(script):
         end = duration if i == len(script) - 1 else min(t + seconds, duration)
@@ -309,22 +365,26 @@ def command_schedule(args, control_dt):
         t = end
         if t >= duration:
             break
-    return [s for s in segments if s[2] > s[1]]
+    segments = [s for s in segments if s[2] > s[1]]
+    if not segments:
+        raise DeployError(f"--duration {duration:g} s is shorter than one control period ({control_dt:g} s)")
+    return segments
 
 
 def open_recorder(model, path, fps):
+    """The renderer first: if none can be created, nothing has been written (check_args vetted the path)."""
+    try:
+        renderer = mujoco.Renderer(model, height=480, width=640)
+    except Exception as e:
+        raise DeployError(f"--record needs an OpenGL backend and none could be created ({str(e).splitlines()[0]}); "
+                          "headless, set MUJOCO_GL=egl or MUJOCO_GL=osmesa")
     try:
         import imageio.v2 as imageio
         writer = imageio.get_writer(path, fps=fps, macro_block_size=1)
     except Exception as e:
-        raise DeployError(f"cannot write video {path}: {str(e).splitlines()[0]} (mp4 needs imageio-ffmpeg)")
-    try:
-        renderer = mujoco.Renderer(model, height=480, width=640)
-    except Exception as e:
-        writer.close()
-        Path(path).unlink(missing_ok=True)
-        raise DeployError(f"--record needs an OpenGL backend and none could be created ({str(e).splitlines()[0]}); "
-                          "headless, set MUJOCO_GL=egl or MUJOCO_GL=osmesa")
+        renderer.close()
+        Path(path).unlink(missing_ok=True)  # did not exist before (check_args): ours
+        raise DeployError(f"cannot write video {path}: {str(e).splitlines()[0]}")
     return writer, renderer
 
 
@@ -352,6 +412,7 @@ def print_table(rows):
 
 
 def run(args):
+    check_args(args)
     torch.set_num_threads(1)
     policy, meta = load_policy(args.policy)
     try:
@@ -377,8 +438,6 @@ def run(args):
 
     viewer = writer = renderer = None
     if args.viewer:
-        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise DeployError("--viewer needs a display (DISPLAY or WAYLAND_DISPLAY); headless, use --record")
         try:
             viewer = mujoco.viewer.launch_passive(model, data)
         except Exception as e:
@@ -487,13 +546,13 @@ def run(args):
               "segments": [{k: r[k] for k in ("cmd", "vel", "abs_err")} for r in rows],
               "inference_ms_p50": None if p50 is None else round(float(p50), 4),
               "inference_ms_p99": None if p99 is None else round(float(p99), 4), "overruns": overruns}
-    print(json.dumps(result))
+    result = json_safe(result)
+    print(json.dumps(result, allow_nan=False))
     return result
 
 
 if __name__ == "__main__":
     try:
-        run(tyro.cli(Args))
+        run(parse_args())
     except DeployError as e:
-        print(f"go2_deploy: error: {e}", file=sys.stderr)
-        sys.exit(1)
+        sys.exit(f"error: {e}")

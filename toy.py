@@ -5,29 +5,37 @@ States s ~ U([-3, 3]^2), one step, return = reward; rewards inside |s| <= 1 carr
 from [-2, 2]^2: an MSE regression, and a velocity field trained with flow matching whose value is
 the truncated mean of n ODE samples, with the CoV from the same samples.
 
-    python toy.py --out assets         # 3 seeds (~1.5-2 min on 2 cores): toy.png, table, last line JSON
-    python toy.py --quick --out /tmp   # seconds; what the test runs
+    python toy.py --out assets --overwrite   # 3 seeds (~1.5-2 min on 2 cores): toy.png, table, last line JSON
+    python toy.py --quick --out /tmp         # ~5 s, a small MLP that still shows the effect; what the test runs
 
 Single step, so the flow target z_hat is the sampled reward itself: nothing is bootstrapped and
 the old-network velocity clipping (Eq. 20) has nothing to stabilise; the loss is plain CFM.
-Rewards are used raw (no scaling), and there is no policy: this checks the critic only.
+Rewards are used raw (no scaling), and there is no policy: this checks the critic only. An existing
+toy.png is never replaced without --overwrite.
 """
+import importlib.util
 import json
+import math
 import os
+import sys
 import time
-from dataclasses import dataclass
-from typing import Optional
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 import torch.nn as nn
 
-from flowcritic import (VelocityField, coefficient_of_variation, flow_matching_loss, flow_path, mlp,
+from flowcritic import (VelocityField, cli, coefficient_of_variation, flow_matching_loss, flow_path, mlp,
                         sample_returns, truncated_mean)
+
+QUICK = dict(seeds=2, hidden=(64, 64), steps=1000, learning_rate=3e-3, n_data=4096, grid=21)
 
 
 @dataclass
 class Args:
+    """Single-step value estimation (the paper's Sec. V-A, Fig. 3): MSE point estimate vs FlowCritic.
+    --quick runs a seconds-long version (2 seeds, MLP 64x64, 1000 steps) that still shows the effect."""
+
     seeds: int = 3
     """number of seeds (1..seeds); the table shows mean and std over them"""
     n_samples: int = 10
@@ -51,9 +59,12 @@ class Args:
     grid: int = 61
     """evaluation grid points per axis over [-3, 3]"""
     out: str = "."
-    """folder for toy.png"""
+    """folder for toy.png (created if missing)"""
+    overwrite: bool = False
+    """replace an existing toy.png in --out"""
     quick: bool = False
-    """tiny run for the test: 2 seeds, 4096 pairs, 150 steps, 31x31 grid"""
+    """seconds-long run (what the test runs): 2 seeds, MLP 64x64, 1000 steps at lr 3e-3, 4096 pairs, 21x21 grid
+    (for the settings left at their defaults)"""
     threads: int = 1
     """torch CPU threads (one is fastest for these small matmuls on a shared CPU)"""
     seed_offset: int = 0
@@ -88,6 +99,44 @@ def regions(s):
     noisy = s.norm(dim=-1) <= 1.0
     inside = (s.abs() <= 2.0).all(-1)
     return {"noisy": noisy, "quiet": inside & ~noisy, "ood": ~inside}
+
+
+def eval_grid(points):
+    xs = np.linspace(-3, 3, points)
+    gx, gy = np.meshgrid(xs, xs)
+    return xs, torch.tensor(np.stack([gx.ravel(), gy.ravel()], -1), dtype=torch.float32)
+
+
+def check_args(args):
+    """args with --quick applied (to the settings left at their defaults), each value checked against its
+    meaning before any training (ValueError)."""
+    if args.quick:
+        args = replace(args, **{k: v for k, v in QUICK.items() if getattr(args, k) == getattr(Args(), k)})
+    for name, low in (("seeds", 1), ("n_samples", 2), ("n_data", 1), ("steps", 1), ("batch_size", 1),
+                      ("ode_steps", 1), ("grid", 2), ("threads", 1), ("seed_offset", 0)):
+        if getattr(args, name) < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    if not 0 <= args.trunc_m < args.n_samples:
+        raise ValueError(f"--trunc-m must be in [0, n_samples), got {args.trunc_m} with n_samples {args.n_samples}")
+    if not args.hidden or min(args.hidden) < 1:
+        raise ValueError(f"--hidden needs one or more positive widths, got {list(args.hidden)}")
+    for name in ("learning_rate", "max_grad_norm"):
+        if not (math.isfinite(getattr(args, name)) and getattr(args, name) > 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be a positive number, got {getattr(args, name)}")
+    empty = [k for k, mask in regions(eval_grid(args.grid)[1]).items() if not mask.any()]
+    if empty:
+        raise ValueError(f"--grid {args.grid} puts no state in the {' and '.join(empty)} region; use an odd grid >= 5")
+    if importlib.util.find_spec("matplotlib") is None:
+        raise ValueError("toy.py draws its figure with matplotlib: pip install matplotlib")
+    path = os.path.join(args.out, "toy.png")
+    if os.path.exists(path) and not args.overwrite:
+        raise ValueError(f"{path} exists; pass --overwrite to replace it, or choose another --out")
+    folder = args.out
+    while not os.path.exists(folder):  # the nearest existing folder on the way must take the new ones
+        folder = os.path.dirname(os.path.abspath(folder))
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+        raise ValueError(f"--out {args.out}: {folder} is not a writable folder")
+    return args
 
 
 # ----------------------------------------------------------------------------- training
@@ -180,17 +229,11 @@ def plot(path, args, xs, err_point, err_flow, cov, std):
     plt.close(fig)
 
 
-def main(args: Optional[Args] = None):
-    import tyro
-
-    args = args or tyro.cli(Args)
-    if args.quick:
-        args.seeds, args.steps, args.n_data, args.grid = 2, 150, 4096, 31
+def main(args: Args):
+    args = check_args(args)
     torch.set_num_threads(args.threads)
     start = time.time()
-    xs = np.linspace(-3, 3, args.grid)
-    gx, gy = np.meshgrid(xs, xs)
-    grid = torch.tensor(np.stack([gx.ravel(), gy.ravel()], -1), dtype=torch.float32)
+    xs, grid = eval_grid(args.grid)
     masks = regions(grid)
     truth = v_star(grid)
 
@@ -228,19 +271,26 @@ def main(args: Optional[Args] = None):
         a = np.array(vals)
         print(f"{row:34s}" + "".join(f"{mu:10.3f} +-{sd:6.3f}" for mu, sd in zip(a.mean(0), a.std(0))))
 
-    os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "toy.png")
-    plot(path, args, xs, maps["err_point"], maps["err_flow"], maps["cov"], maps["std"])
-    print(f"\nfigure: {path}; total {time.time() - start:.1f} s")
+    if all(np.isfinite(m).all() for m in maps.values()):
+        os.makedirs(args.out, exist_ok=True)
+        plot(path, args, xs, maps["err_point"], maps["err_flow"], maps["cov"], maps["std"])
+        print(f"\nfigure: {path}; total {time.time() - start:.1f} s")
+    else:
+        print(f"\nfigure: not drawn, estimates not finite (training diverged); total {time.time() - start:.1f} s")
 
-    def summary(row):
-        return {k: float(v) for k, v in zip(names, np.array(stats[row]).mean(0))}
+    def summary(row):  # NaN (a diverged run) as null: json.dumps would write NaN, which is not JSON
+        return {k: float(v) if np.isfinite(v) else None for k, v in zip(names, np.array(stats[row]).mean(0))}
 
     result = {"err_point": summary("|err| point"), "err_flow": summary(f"|err| {main_flow}"),
               "cov": summary(f"flow cov n={args.n_samples} (mean)")}
-    print(json.dumps(result))
+    print(json.dumps(result, allow_nan=False))
     return result
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        cli_args = check_args(cli(Args, sys.argv[1:], Args()))
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    main(cli_args)
