@@ -17,9 +17,10 @@ import copy
 import json
 import math
 import os
+import signal
 import sys
 import time
-import signal
+import warnings
 from dataclasses import asdict, dataclass, replace
 from typing import Literal, Optional
 
@@ -511,8 +512,12 @@ def load_checkpoint(path):
     if not os.path.isfile(path):
         raise ValueError(f"--resume: no such checkpoint file: {path}")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns (a second line) when handed e.g. an exported policy
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
+        if "TorchScript" in str(e):
+            raise ValueError(f"--resume: {path} is an exported policy (TorchScript), not a checkpoint")
         raise ValueError(f"--resume: cannot read checkpoint {path}: {type(e).__name__}: {str(e).splitlines()[0]}")
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"--resume: {path} is not a {CHECKPOINT_FORMAT} checkpoint written by flowcritic.py")
@@ -571,6 +576,7 @@ def check_args(args):
         assert isinstance(kw, dict)
     except Exception:
         raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
+    envs.check_make(args.env, args.num_envs, seed=args.seed, **kw)
     if args.track:
         try:
             import wandb  # noqa: F401
@@ -578,6 +584,20 @@ def check_args(args):
             raise ValueError("--track needs wandb: pip install wandb")
     if args.run_dir is not None:
         check_writable(args.run_dir, "--run-dir")
+    run_dir, own = run_folder(args)
+    if holds_run(run_dir) and not own:
+        raise ValueError(f"{run_dir} already holds a run; continue it with --resume {os.path.join(run_dir, 'checkpoint.pt')} "
+                         f"or choose another --run-dir")
+
+
+def run_folder(args):
+    """The run's folder, and whether it is the folder of the checkpoint being resumed (which holds a run)."""
+    if args.resume is None:
+        name = f"{args.env}__{args.exp_name}__{args.critic}__{args.seed}__{int(time.time())}"
+        return args.run_dir or os.path.join("runs", name), False
+    own = os.path.dirname(os.path.abspath(args.resume))
+    run_dir = args.run_dir or own
+    return run_dir, os.path.isdir(run_dir) and os.path.samefile(run_dir, own)
 
 
 def bf16_is_faster(hidden, obs_dim, states=1024, n=10):
@@ -645,11 +665,8 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
         envs.MujocoVecEnv.num_threads = args.threads  # MuJoCo's batch threads too
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
     ckpt = load_checkpoint(args.resume) if args.resume else None
-    run_name = f"{args.env}__{args.exp_name}__{args.critic}__{args.seed}__{int(time.time())}"
-    run_dir = args.run_dir or (os.path.dirname(os.path.abspath(args.resume)) if ckpt else os.path.join("runs", run_name))
-    if holds_run(run_dir) and not (ckpt and os.path.samefile(run_dir, os.path.dirname(os.path.abspath(args.resume)))):
-        raise ValueError(f"{run_dir} already holds a run; continue it with --resume {os.path.join(run_dir, 'checkpoint.pt')} "
-                         f"or choose another --run-dir")
+    run_dir, _ = run_folder(args)
+    run_name = os.path.basename(os.path.normpath(run_dir))
     N, T = args.num_envs, args.num_steps
     batch_size = N * T
     minibatch_size = batch_size // args.num_minibatches
@@ -1026,8 +1043,9 @@ def cli(cls, argv, default):
     except SystemExit as e:
         if e.code in (0, None):
             raise
-        lines = [l.strip(" │╭╮╰╯─") for l in err.getvalue().splitlines()]
-        raise ValueError(next((l for l in lines[1:] if l), "bad command line"))
+        lines = [l.strip(" │╭╮╰╯─") for l in err.getvalue().splitlines()[1:]]
+        message = " ".join(lines[: lines.index("")] if "" in lines else lines) or "bad command line"
+        raise ValueError(message.removeprefix("Error parsing "))
 
 
 def parse_args(argv):
@@ -1054,11 +1072,14 @@ def parse_args(argv):
 def main():
     try:
         args = parse_args(sys.argv[1:])
-        if args.bench:
-            benchmark(args)
-            return
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    if args.bench:
+        benchmark(args)
+        return
+    try:
         summary = train(args)
-    except (ValueError, Diverged) as e:
+    except Diverged as e:
         sys.exit(f"error: {e}")
     print(json.dumps(summary))
     if "stopped_by" in summary:

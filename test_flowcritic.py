@@ -794,7 +794,7 @@ def test_envs_use_after_close_raises_instead_of_crashing(name):
         calls += [lambda: env.qpos, lambda: env.qvel[0], env.observation, env.critic_observation,
                   lambda: env.batch.step(1), env.batch.forward]
     if name == "Go2":
-        calls += [lambda: env.base_quat, lambda: env.geom_friction, lambda: env.foot_contacts]
+        calls += [lambda: env.base_quat, lambda: env.geom_friction, lambda: env.opt_cone, lambda: env.foot_contacts]
     for call in calls:
         with pytest.raises(RuntimeError, match="closed"):
             call()
@@ -917,17 +917,21 @@ def test_go2_pd_is_the_training_law():
     qvel[:, 6:] = rng.normal(0, 3, (4, 12))
     env.set_state(qpos, qvel)
     action = rng.normal(0, 5, (4, 12))
+    env.params["latency"][:] = [0.0, 0.2, 0.7, 1.0]  # one substep: the new target waits it out from 0.5 on
     env.physics_step(action)
     target = _genvs.GO2_DEFAULT_Q + 0.25 * action
-    s = env.motor_strength[:, None]
-    tau = np.clip(s * (20.0 * (target - qpos[:, 7:]) - 0.5 * qvel[:, 6:]), -env.torque_limits, env.torque_limits)
-    np.testing.assert_allclose(env.tau, tau, atol=1e-9)
-    assert (np.abs(tau) == env.torque_limits).any() and np.ptp(env.motor_strength) > 0  # clipping exercised
+    target[2:] = _genvs.GO2_DEFAULT_Q  # still the target of the reset
+    p = {k: v[:, None] for k, v in env.params.items()}
+    tau = p["motor_strength"] * (20.0 * p["kp_factor"] * (target - qpos[:, 7:]) - 0.5 * p["kd_factor"] * qvel[:, 6:])
+    np.testing.assert_allclose(env.tau, np.clip(tau, -env.torque_limits, env.torque_limits), atol=1e-9)
+    assert (np.abs(env.tau) == env.torque_limits).any()  # clipping exercised
+    assert min(np.ptp(env.params[k]) for k in ("motor_strength", "kp_factor", "kd_factor")) > 0.01
+    np.testing.assert_array_equal(env.target, _genvs.GO2_DEFAULT_Q + 0.25 * action)  # in force from the next step
 
 
 def test_go2_dims_and_metadata():
     env = _go2_make()
-    assert (env.obs_dim, env.act_dim, env.critic_obs_dim) == (45, 12, 45 + 3 + 4 + 3)
+    assert (env.obs_dim, env.act_dim, env.critic_obs_dim) == (45, 12, 45 + 3 + 4 + len(_genvs.GO2_RANDOMIZATION))
     assert env.max_episode_steps == 1000 and env.dt == 0.02
     assert torch.all(env.action_low == -100) and torch.all(env.action_high == 100)
     obs = env.reset()
@@ -962,20 +966,57 @@ def test_go2_rewards_finite_and_termination():
     assert env.terminated().all()
 
 
-def test_go2_randomisation_changes_parameters():
-    plain, rand = _go2_make("Go2", 16), _go2_make("Go2", 16, randomize=True, noise=True)
+def _go2_model_with(params, xml=_gos.path.join(_GO2_DIR, "scene.xml")):
+    """A plain MjModel carrying one env's GO2_RANDOMIZATION draw, written by hand from the table's meaning."""
+    m = _gmj.MjModel.from_xml_path(xml)
+    base = m.body("base").id
+    m.dof_damping[6:], m.dof_frictionloss[6:], m.dof_armature[6:] = (params[k] for k in
+                                                                     ("joint_damping", "joint_friction", "armature"))
+    m.geom_friction[:, 0] = params["friction"]
+    m.body_mass[base] += params["added_mass"]
+    m.body_ipos[base] += [params["com_x"], params["com_y"], params["com_z"]]
+    m.opt.impratio = 10 ** params["log10_impratio"]
+    m.opt.cone = _gmj.mjtCone.mjCONE_ELLIPTIC if params["elliptic_cone"] > 0.5 else _gmj.mjtCone.mjCONE_PYRAMIDAL
+    _gmj.mj_setConst(m, _gmj.MjData(m))
+    return m
+
+
+def _go2_step_matches(env, models):
+    """One physics substep of every env equals mj_step on models[i] from the same state and torques."""
+    before = [(env.qpos[i].copy(), env.qvel[i].copy()) for i in range(env.num_envs)]
+    env.step(torch.randn(env.num_envs, 12))
+    for i, m in enumerate(models):
+        d = _gmj.MjData(m)
+        d.qpos[:], d.qvel[:], d.ctrl[:] = *before[i], env.tau[i]
+        _gmj.mj_step(m, d)
+        np.testing.assert_allclose(env.qpos[i], d.qpos, rtol=0, atol=1e-12)
+
+
+def test_go2_randomisation_changes_the_simulated_model_within_its_ranges():
+    rand = _go2_make("Go2", 16, randomize=True, noise=True, frame_skip=1)
     rand.reset()
-    base = rand.model.body("base").id
-    mu, mass = rand.geom_friction[:, 0, 0].copy(), rand.body_mass[:, base].copy()
-    assert np.ptp(mu) > 0.1 and np.ptp(mass) > 0.2 and np.ptp(rand.motor_strength) > 0.02
-    np.testing.assert_allclose(mass - rand.model.body_mass[base], rand.added_mass)
-    assert np.ptp(rand.critic_observation()[:, -3:], axis=0).min() > 0  # friction, mass, strength seen
+    first = {k: v.copy() for k, v in rand.params.items()}
+    for k, (low, high) in _genvs.GO2_RANDOMIZATION.items():
+        v = rand.params[k]
+        assert np.all((v >= low) & (v <= high)) and np.ptp(v) > 0.3 * (high - low), k
+    assert 0 < np.mean(rand.opt_cone == _gmj.mjtCone.mjCONE_ELLIPTIC) < 1
+    assert rand.opt_impratio.min() < 3 and rand.opt_impratio.max() > 30
+    # The batch simulates each env with its own draw: the same substep as a model carrying that draw.
+    _go2_step_matches(rand, [_go2_model_with({k: v[i] for k, v in first.items()}) for i in range(16)])
+    np.testing.assert_allclose(rand.critic_observation()[:, -len(first):], np.stack(list(first.values()), 1))
     rand.reset()  # drawn again every episode
-    assert not np.allclose(rand.geom_friction[:, 0, 0], mu) and not np.allclose(rand.body_mass[:, base], mass)
+    assert all(not np.allclose(rand.params[k], first[k]) for k in first)
     assert not np.allclose(rand.observation(), rand.observation())  # fresh noise on every read
+    # Off: the model's own values, the plain model's physics, no noise, the gains as trained.
+    plain = _go2_make("Go2", 4, frame_skip=1)
     plain.reset()
     np.testing.assert_array_equal(plain.observation(), plain.observation())
-    assert np.all(plain.friction == 1) and np.all(plain.motor_strength == 1)
+    m = plain.model
+    nominal = {"joint_damping": 0.01, "joint_friction": 0.0, "armature": 0.01, "friction": 1.0, "kp_factor": 1.0,
+               "kd_factor": 1.0, "motor_strength": 1.0, "log10_impratio": 1.0, "elliptic_cone": 0.0}
+    assert all(np.all(plain.params[k] == nominal.get(k, 0.0)) for k in _genvs.GO2_RANDOMIZATION)
+    assert not hasattr(plain, "dof_damping") and (m.opt.impratio, m.opt.cone) == (10, _gmj.mjtCone.mjCONE_PYRAMIDAL)
+    _go2_step_matches(plain, [_gmj.MjModel.from_xml_path(plain.xml)] * 4)
     pushed = _go2_make("Go2", 4, randomize=True, push_interval_steps=2)
     pushed.reset()
     pushed.step(torch.zeros(4, 12))
@@ -988,7 +1029,7 @@ def test_go2_stairs_builds_and_steps():
     with open(_gos.path.join(_GO2_DIR, "scene_stairs.xml")) as f:
         assert f.read() == _genvs.go2_stairs_xml()
     env = _go2_make("Go2Stairs", 4, randomize=True, noise=True)
-    assert env.obs_dim == 45 and env.critic_obs_dim == 45 + 10 + 35
+    assert env.obs_dim == 45 and env.critic_obs_dim == 45 + 7 + len(_genvs.GO2_RANDOMIZATION) + 35
     env.reset()
     np.testing.assert_allclose(env.qpos[:, 0], env.level * _genvs.STAIRS_TILE)
     assert np.all(_go2_make("Go2Stairs", 4, init_max_level=0).level == 0)
@@ -1007,6 +1048,40 @@ def test_go2_stairs_builds_and_steps():
     env.ep_length[:] = 500
     env._reset_rows(np.arange(4))
     assert np.all((env.level == level + 1) | (level == _genvs.STAIRS_LEVELS - 1))
+
+
+def test_go2_clutter_builds_steps_and_its_heights_are_the_obstacles():
+    env = _go2_make("Go2Clutter", 4, randomize=True, noise=True)
+    n_obst = sum(count for _, count, *_ in _genvs.GO2_CLUTTER)
+    assert env.obs_dim == 45 and env.critic_obs_dim == 45 + 7 + len(_genvs.GO2_RANDOMIZATION) + 35
+    assert 2 * env.obstacle_radius.max() <= 0.04 + 1e-9 and len(env.obstacle_mocap) == n_obst
+    env.reset()
+    xy = env.obstacles_xy().copy()
+    dist = np.linalg.norm(xy - env.qpos[:, None, :2], axis=-1)
+    assert dist.min() >= env.clutter_clear and dist.max() <= env.clutter_radius  # none under the robot at spawn
+    for _ in range(10):
+        env.step(torch.randn(4, 12) * 0.3)
+        assert torch.isfinite(env.critic_obs()).all()
+    # One that is far behind is placed again in the ring around the robot; a new episode scatters all of them.
+    env.mocap_pos[0, env.obstacle_mocap[0], :2] = env.qpos[0, :2] + [10.0, 0.0]
+    env.step(torch.zeros(4, 12))
+    assert np.linalg.norm(env.obstacles_xy() - env.qpos[:, None, :2], axis=-1).max() <= env.clutter_radius
+    env._reset_rows(np.arange(4))
+    assert not np.allclose(env.obstacles_xy(), xy)
+    # Heights near the robot (the critic's grid) equal ray casts onto the obstacles.
+    m, d, rng = env.model, _gmj.MjData(env.model), np.random.default_rng(0)
+    d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = env.qpos[0], env.mocap_pos[0], env.mocap_quat[0]
+    d.qpos[2] = 5.0  # the robot out of the rays' way
+    _gmj.mj_forward(m, d)
+    near = env.obstacles_xy()[0][np.linalg.norm(env.obstacles_xy()[0] - env.qpos[0, :2], axis=-1) < 1.2]
+    pts = np.concatenate([near[rng.integers(0, len(near), 100)] + rng.normal(0, 0.03, (100, 2)),
+                          env.qpos[0, :2] + rng.uniform(-1, 1, (100, 2))])
+    h = env.terrain_height(np.broadcast_to(pts, (4,) + pts.shape).copy())[0]
+    gid = np.zeros(1, np.int32)
+    for (x, y), height in zip(pts, h):
+        ray = _gmj.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
+        assert abs(1.0 - ray - height) < 1e-9
+    assert (h > 0).sum() > 50 and h.max() <= 0.04 + 1e-9
 
 
 # ===================================================================== go2_deploy.py
@@ -1317,6 +1392,28 @@ BAD_CLI = [
     ("toy.py", ["--quick", "--out", "{tmp}"]),  # holds toy.png
     ("toy.py", ["--out", "{inputs}/notes.txt/figures"]),
     ("toy.py", ["--steps", "many"]),
+    ("flowcritic.py", ["--num-envs", "abc"]),
+    ("flowcritic.py", ["--learning-rate", "nan"]),
+    ("flowcritic.py", ["--gamma", "1.5"]),
+    ("flowcritic.py", ["--gae-lambda", "-0.1"]),
+    ("flowcritic.py", ["--actor-hidden"]),  # no widths
+    ("flowcritic.py", ["--critic-hidden", "64", "0"]),
+    ("flowcritic.py", ["--update-epochs", "0"]),
+    ("flowcritic.py", ["--total-timesteps", "100"]),  # less than one batch
+    ("flowcritic.py", ["--eval-episodes", "0"]),
+    ("flowcritic.py", ["--vclip-delta", "0"]),
+    ("flowcritic.py", ["--cov-alpha", "-1"]),
+    ("flowcritic.py", ["--threads", "-1"]),
+    ("flowcritic.py", ["--preset", "gpu"]),
+    ("flowcritic.py", ["--bf16", "maybe"]),
+    ("flowcritic.py", ["--unknown-flag", "1"]),
+    ("flowcritic.py", ["--env-kwargs", "[1, 2]"]),
+    ("flowcritic.py", ["--env-kwargs", '{"no_such_option": 1}']),
+    ("flowcritic.py", ["--env", "Go2", "--env-kwargs", '{"randomize": "false"}']),  # a string is not a bool
+    ("flowcritic.py", ["--run-dir", "{inputs}/notes.txt/run"]),
+    ("flowcritic.py", ["--track"]),  # wandb is not installed
+    ("flowcritic.py", ["--resume", "{inputs}/garbage.pt"]),
+    ("flowcritic.py", ["--resume", "{inputs}/ant.pt"]),  # a policy, not a checkpoint
 ]
 
 
