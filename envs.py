@@ -119,6 +119,7 @@ class Batch:
         shape = np.shape(getattr(self._data, name))
         components = {"qpos": mujoco.mjtState.mjSTATE_QPOS, "qvel": mujoco.mjtState.mjSTATE_QVEL,
                       "act": mujoco.mjtState.mjSTATE_ACT, "ctrl": mujoco.mjtState.mjSTATE_CTRL,
+                      "mocap_pos": mujoco.mjtState.mjSTATE_MOCAP_POS, "mocap_quat": mujoco.mjtState.mjSTATE_MOCAP_QUAT,
                       "qfrc_applied": mujoco.mjtState.mjSTATE_QFRC_APPLIED,
                       "xfrc_applied": mujoco.mjtState.mjSTATE_XFRC_APPLIED, "time": mujoco.mjtState.mjSTATE_TIME}
         if name in components:
@@ -135,11 +136,15 @@ class Batch:
         return out
 
     def expand(self, name):
-        """Per-env values of an MjModel field, (N, ...), writable; call set_const() after mass/inertia edits."""
+        """Per-env values of an MjModel field, (N, ...), writable; MjOption fields as "opt.<name>", (N,).
+        Call set_const() after mass/inertia edits."""
         size, elem = ctypes.c_int(), ctypes.c_int()
         ptr = self.lib.mjb_expand(self.handle, name.encode(), ctypes.byref(size), ctypes.byref(elem))
         if not ptr:
             raise ValueError(f"{name} is not an MjModel field the batch can expand")
+        if name.startswith("opt."):  # stored as mjtNum or int
+            dtype = np.float64 if isinstance(getattr(self.model.opt, name[4:]), float) else np.int32
+            return self._array(ptr, dtype, (self.num_envs,))
         template = np.asarray(getattr(self.model, name))
         return self._array(ptr, template.dtype, (self.num_envs,) + template.shape)
 
@@ -902,7 +907,8 @@ def main():
 # Unitree Go2 velocity tracking after legged_gym / unitree_rl_gym (Go2RoughCfg): 200 Hz physics, 50 Hz
 # policy, PD (kp 20, kd 0.5) at the physics rate, target = default + 0.25 * action, torques clipped to the
 # URDF limits, 20 s episodes. The policy sees only what the robot measures (no base linear velocity);
-# the critic also gets base velocity, foot contacts, friction, added mass and, on stairs, terrain heights.
+# the critic also gets base velocity, foot contacts, the randomised model parameters and, on stairs and
+# clutter, terrain heights.
 GO2_ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "go2")
 GO2_JOINTS = [f"{leg}_{part}_joint" for leg in ("FL", "FR", "RL", "RR") for part in ("hip", "thigh", "calf")]
 GO2_DEFAULT_Q = np.array([0.1, 0.8, -1.5, -0.1, 0.8, -1.5, 0.1, 1.0, -1.5, -0.1, 1.0, -1.5])
@@ -912,6 +918,26 @@ GO2_OBS_SCALES = {"base_ang_vel": [0.25] * 3, "projected_gravity": [1.0] * 3, "c
 GO2_OBS_NOISE = {"base_ang_vel": 0.2, "projected_gravity": 0.05, "command": 0.0, "joint_pos": 0.01,
                  "joint_vel": 1.5, "last_action": 0.0}
 GO2_OBS_NOISE_VEC = np.concatenate([GO2_OBS_NOISE[k] * np.array(s) for k, s in GO2_OBS_SCALES.items()])
+
+# Domain randomisation: what differs between published Go2 models and the real robot, drawn uniformly per env
+# at every episode start (randomize=True; IMU and encoder noise is GO2_OBS_NOISE, switched by noise=True).
+# Source keys as in shared/go2_facts.md: MEN Menagerie go2.xml, RLG unitree_rl_gym training, RLG-62 its PR #62
+# MuJoCo go2.xml, UROS unitree_ros, PG mujoco_playground Go1 randomize.py. MuJoCo's batch keeps per-env copies
+# of model *and* option fields (mjb_expand "opt.cone"), so even the contact solver settings vary per env.
+GO2_RANDOMIZATION = {  # name: (low, high)
+    "joint_damping": (0.0, 3.0),  # N*m*s/rad, leg joints: RLG-62 0.001, UROS 0.01, MEN 2; issue 11: ~2-3 on the robot
+    "joint_friction": (0.0, 0.4),  # N*m frictionloss: RLG 0, RLG-62 0.1, MEN and UROS 0.2, PG Go1 0.3 (hip, thigh)
+    "armature": (0.005, 0.02),  # kg*m^2: PG Go1 0.005, MEN and RLG-62 0.01 (below 0.005 the 200 Hz PD is unstable)
+    "kp_factor": (0.8, 1.2),  # x kp 20 (RLG): +-20 %, issue 11
+    "kd_factor": (0.8, 1.2),  # x kd 0.5 (RLG): +-20 %
+    "motor_strength": (0.9, 1.1),  # x torque: legged_gym-style motor strength
+    "friction": (0.4, 1.25),  # foot/ground sliding friction: PG Go1 floor 0.4-1.0, RLG 0.5-1.25
+    "added_mass": (-1.0, 1.0),  # kg on the base: RLG (off there) and PG Go1 torso +-1
+    "com_x": (-0.05, 0.05), "com_y": (-0.05, 0.05), "com_z": (-0.05, 0.05),  # m, base COM offset: PG Go1 +-0.05
+    "latency": (0.0, 1.0),  # control periods before a new joint target acts (in physics substeps)
+    "log10_impratio": (0.0, 2.0),  # impratio 1 (MuJoCo default, RLG-62) .. 100 (MEN); ours 10
+    "elliptic_cone": (0.0, 1.0),  # > 0.5: elliptic (MEN), else pyramidal (MuJoCo default, RLG-62, MEN-MJX)
+}
 
 
 def quat_rotate_inverse(q, v):
@@ -977,9 +1003,10 @@ def reward_base_height(height, target=0.28):
 class Go2(MujocoVecEnv):
     """Go2 velocity tracking on flat ground. Any setting below is also a keyword option, e.g.
     envs.make("Go2", n, noise=False, randomize=False) for deterministic tests and deploy parity:
-    noise switches the observation noise, randomize the per-episode friction, added base mass, motor
-    strength and the pushes. Critic observation: the noise-free policy observation, then base linear
-    velocity (body frame, x2), foot contacts (4), friction, added base mass (kg), motor strength."""
+    noise switches the observation noise, randomize the per-episode draw of GO2_RANDOMIZATION and the
+    pushes. Critic observation: the noise-free policy observation, then base linear velocity (body
+    frame, x2), foot contacts (4) and the GO2_RANDOMIZATION parameters of the episode (the model's own
+    values with randomize=False)."""
 
     xml = os.path.join(GO2_ASSETS, "scene.xml")
     frame_skip = 4  # 4 x 0.005 s physics steps per 0.02 s policy step
@@ -997,7 +1024,6 @@ class Go2(MujocoVecEnv):
     zero_command_prob = 0.1  # whole command zero: learn to stand
     spawn_height = 0.36  # legged_gym: 0.42, from where 40% of robots land kneeling at kp 20 (0.36: 26%)
     max_roll, max_pitch = 0.8, 1.0
-    friction_range, added_mass_range, motor_strength_range = (0.5, 1.25), (-1.0, 1.0), (0.9, 1.1)
     push_interval_steps, push_velocity = 750, 1.0
 
     positive_options = MujocoVecEnv.positive_options + ("command_resample_steps", "push_interval_steps")
@@ -1010,7 +1036,7 @@ class Go2(MujocoVecEnv):
         self.last_action, self.tau = np.zeros((n, 12)), np.zeros((n, 12))
         self.air_time, self.last_contact = np.zeros((n, 4)), np.zeros((n, 4), dtype=bool)
         self.first_contact = np.zeros((n, 4), dtype=bool)
-        self.friction, self.added_mass, self.motor_strength = np.ones(n), np.zeros(n), np.ones(n)
+        self.params = {k: np.zeros(n) for k in GO2_RANDOMIZATION}  # this episode's draw, per env
         super().__init__(num_envs, seed=seed, device=device, **options)
 
         m = self.model
@@ -1020,8 +1046,18 @@ class Go2(MujocoVecEnv):
         lo, hi = m.jnt_range[1:, 0], m.jnt_range[1:, 1]
         mid, half = (lo + hi) / 2, (hi - lo) / 2
         self.soft_low, self.soft_high = mid - 0.9 * half, mid + 0.9 * half
-        if self.randomize:  # per-env copies of these model fields
-            self.geom_friction, self.body_mass = self.batch.expand("geom_friction"), self.batch.expand("body_mass")
+        self.target = np.tile(GO2_DEFAULT_Q, (n, 1))  # the joint target in force (latency delays a new one)
+        self.base_id = m.body("base").id
+        nominal = {"joint_damping": m.dof_damping[6], "joint_friction": m.dof_frictionloss[6],
+                   "armature": m.dof_armature[6], "friction": m.geom_friction[:, 0].max(),
+                   "kp_factor": 1.0, "kd_factor": 1.0, "motor_strength": 1.0, "log10_impratio": np.log10(m.opt.impratio),
+                   "elliptic_cone": float(m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC)}
+        for k, v in self.params.items():  # the model's own values until randomize draws new ones
+            v[:] = nominal.get(k, 0.0)
+        if self.randomize:  # per-env copies of the model and option fields that _randomize_model draws
+            for k in ("dof_damping", "dof_frictionloss", "dof_armature", "geom_friction", "body_mass", "body_ipos",
+                      "opt.impratio", "opt.cone"):
+                setattr(self, k.replace(".", "_"), self.batch.expand(k))  # views: close() drops them
 
     # ------------------------------------------------------------------ state views
     def sensor(self, name):
@@ -1077,8 +1113,7 @@ class Go2(MujocoVecEnv):
         return obs
 
     def privileged(self):
-        return [self.base_lin_vel * 2.0, self.foot_contacts.astype(float), self.friction[:, None],
-                self.added_mass[:, None], self.motor_strength[:, None]]
+        return [self.base_lin_vel * 2.0, self.foot_contacts.astype(float), np.stack(list(self.params.values()), 1)]
 
     def critic_observation(self):
         return np.concatenate([self.clean_observation()] + self.privileged(), 1)
@@ -1089,15 +1124,20 @@ class Go2(MujocoVecEnv):
 
     def physics_step(self, action):
         # legged_gym's PD at the physics rate; self.tau keeps the last substep's torques, as legged_gym does.
+        # With latency, the previous target stays in force for the first round(latency * frame_skip) substeps.
         self.last_action = action
-        target, strength = GO2_DEFAULT_Q + self.action_scale * action, self.motor_strength[:, None]
+        p = {k: v[:, None] for k, v in self.params.items()}
+        new_target, kp, kd = GO2_DEFAULT_Q + self.action_scale * action, self.kp * p["kp_factor"], self.kd * p["kd_factor"]
+        delay = np.round(p["latency"] * self.frame_skip)
         failed = np.zeros(self.num_envs, dtype=bool)
-        for _ in range(self.frame_skip):
-            tau = strength * (self.kp * (target - self.joint_pos) - self.kd * self.joint_vel)
+        for sub in range(self.frame_skip):
+            target = np.where(sub < delay, self.target, new_target)
+            tau = p["motor_strength"] * (kp * (target - self.joint_pos) - kd * self.joint_vel)
             self.tau = np.clip(tau, -self.torque_limits, self.torque_limits)
             self.ctrl[:] = self.tau
             if self.batch.step(1):
                 failed |= self.batch.status != 0
+        self.target = new_target
         self._post_physics()
         return np.flatnonzero(failed)
 
@@ -1160,19 +1200,43 @@ class Go2(MujocoVecEnv):
         return np.zeros((len(rows), 3))
 
     def terrain_height(self, xy):
+        """Terrain height under world points xy [N, ..., 2], the first axis the envs."""
         return np.zeros(xy.shape[:-1])
+
+    height_points_x, height_points_y = np.linspace(-0.4, 0.8, 7), np.linspace(-0.3, 0.3, 5)
+
+    def height_samples(self):
+        """A yaw-aligned grid of terrain heights around each robot, as base height above them (the
+        privileged terrain input of Go2Stairs and Go2Clutter)."""
+        px, py = np.meshgrid(self.height_points_x, self.height_points_y, indexing="ij")
+        q = self.base_quat
+        yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        px, py = px.ravel()[None], py.ravel()[None]
+        xy = self.qpos[:, None, :2] + np.stack([c * px - s * py, s * px + c * py], -1)
+        return np.clip(self.qpos[:, 2:3] - 0.3 - self.terrain_height(xy), -1, 1)
+
+    def _randomize_model(self, rows):
+        """A new draw of GO2_RANDOMIZATION for envs `rows`, written into their copies of the model."""
+        for k, (low, high) in GO2_RANDOMIZATION.items():
+            self.params[k][rows] = self.rng.uniform(low, high, len(rows))
+        p, m, b = {k: v[rows] for k, v in self.params.items()}, self.model, self.base_id
+        self.dof_damping[rows, 6:] = p["joint_damping"][:, None]  # leg joints (dofs 0-5: the free base)
+        self.dof_frictionloss[rows, 6:] = p["joint_friction"][:, None]
+        self.dof_armature[rows, 6:] = p["armature"][:, None]
+        self.geom_friction[rows, :, 0] = p["friction"][:, None]  # every geom: a contact takes the larger
+        self.body_mass[rows, b] = m.body_mass[b] + p["added_mass"]
+        self.body_ipos[rows, b] = m.body_ipos[b] + np.stack([p["com_x"], p["com_y"], p["com_z"]], 1)
+        self.opt_impratio[rows] = 10.0 ** p["log10_impratio"]
+        self.opt_cone[rows] = np.where(p["elliptic_cone"] > 0.5, mujoco.mjtCone.mjCONE_ELLIPTIC,
+                                       mujoco.mjtCone.mjCONE_PYRAMIDAL)
+        self.batch.set_const(rows)  # inertia-derived constants follow the new mass, COM and armature
 
     def _reset_rows(self, rows):
         # legged_gym reset_idx: batched draws from one generator, written into the batch's state rows.
         n = len(rows)
         if self.randomize:
-            self.friction[rows] = self.rng.uniform(*self.friction_range, n)
-            self.added_mass[rows] = self.rng.uniform(*self.added_mass_range, n)
-            self.motor_strength[rows] = self.rng.uniform(*self.motor_strength_range, n)
-            self.geom_friction[rows, :, 0] = self.friction[rows, None]  # every geom: a contact takes the max
-            base = self.model.body("base").id
-            self.body_mass[rows, base] = self.model.body_mass[base] + self.added_mass[rows]
-            self.batch.set_const(rows)
+            self._randomize_model(rows)
         self.origin[rows] = self.spawn_origin(rows)
         yaw = self.rng.uniform(-np.pi, np.pi, n)
         self.batch.reset(rows)
@@ -1182,7 +1246,7 @@ class Go2(MujocoVecEnv):
         self.qvel[rows, :6] = self.rng.uniform(-0.5, 0.5, (n, 6))
         self.batch.forward(rows)
         self.commands[rows] = self._sample_commands(n)
-        self.last_action[rows] = 0.0
+        self.last_action[rows], self.target[rows] = 0.0, GO2_DEFAULT_Q
         self.air_time[rows], self.last_contact[rows] = 0.0, False
         self.ep_return[rows] = 0.0
         self.ep_length[rows] = 0
@@ -1262,7 +1326,6 @@ class Go2Stairs(Go2):
 
     xml = os.path.join(GO2_ASSETS, "scene_stairs.xml")
     init_max_level = 3
-    height_points_x, height_points_y = np.linspace(-0.4, 0.8, 7), np.linspace(-0.3, 0.3, 5)
     height_map_res = 0.02
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
@@ -1303,15 +1366,6 @@ class Go2Stairs(Go2):
         idx = np.where(inside[..., None], idx, 0)
         return np.where(inside, self.hmap[idx[..., 0], idx[..., 1]], 0.0)
 
-    def height_samples(self):
-        px, py = np.meshgrid(self.height_points_x, self.height_points_y, indexing="ij")
-        q = self.base_quat
-        yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
-        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        px, py = px.ravel()[None], py.ravel()[None]
-        xy = self.qpos[:, None, :2] + np.stack([c * px - s * py, s * px + c * py], -1)
-        return np.clip(self.qpos[:, 2:3] - 0.3 - self.terrain_height(xy), -1, 1)
-
     def privileged(self):
         return super().privileged() + [self.height_samples()]
 
@@ -1333,7 +1387,89 @@ class Go2Stairs(Go2):
         return origin
 
 
-TASKS["Go2"], TASKS["Go2Stairs"] = Go2, Go2Stairs
+# Cluttered floor, the paper's first scenario ("wooden sticks, balls"): (kind, count, radius m, half-length m).
+# Sticks lie flat, balls sit on the floor; both at most 4 cm high (issue 11). Sizes are spread evenly over
+# the ranges; positions and stick directions are drawn again at every episode start.
+GO2_CLUTTER = [
+    ("stick", 14, (0.010, 0.020), (0.10, 0.30)),  # 2-4 cm thick, 0.2-0.6 m long
+    ("ball", 10, (0.010, 0.020), (0.0, 0.0)),  # 2-4 cm across
+]
+
+
+class Go2Clutter(Go2):
+    """Go2 on flat ground strewn with GO2_CLUTTER, which is static (mocap bodies: sticks do not roll). At
+    each episode start the obstacles are scattered over a disk of clutter_radius around the robot (none
+    within clutter_clear of it); an obstacle that falls more than clutter_radius away is placed again in
+    the ring clutter_clear..clutter_radius around the robot, so it walks in clutter of the same density all
+    episode. The critic also sees the 7 x 5 grid of terrain heights (Go2.height_samples)."""
+
+    fields = Go2.fields + ("mocap_pos", "mocap_quat")  # the obstacles' poses, per env
+    clutter_radius, clutter_clear = 2.5, 1.0  # m; 24 obstacles on the 2.5 m disk: ~1.2 per m^2
+
+    def load_model(self):
+        spec = mujoco.MjSpec.from_file(self.xml)
+        sizes, rng = [], np.random.default_rng(0)  # fixed sizes: the model is the same for every seed
+        for kind, count, (r0, r1), (l0, l1) in GO2_CLUTTER:
+            for i, (r, half) in enumerate(zip(np.linspace(r0, r1, count), rng.permutation(np.linspace(l0, l1, count)))):
+                body = spec.worldbody.add_body(name=f"{kind}_{i}", mocap=True, pos=[0, 0, -1])
+                geom = dict(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, half, 0], fromto=[-half, 0, 0, half, 0, 0]) \
+                    if half > 0 else dict(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0, 0])
+                body.add_geom(name=f"{kind}_{i}", rgba=[0.6, 0.45, 0.3, 1], friction=[1.0, 0.005, 0.0001], **geom)
+                sizes.append((r, half))
+        model = spec.compile()
+        self.obstacle_radius, self.obstacle_half = np.array(sizes).T
+        self.obstacle_mocap = np.array([model.body_mocapid[model.body(f"{k}_{i}").id]
+                                        for k, count, *_ in GO2_CLUTTER for i in range(count)])
+        return model
+
+    def __init__(self, num_envs, seed=0, device="cpu", **options):
+        self.obstacle_yaw = np.zeros((num_envs, sum(count for _, count, *_ in GO2_CLUTTER)))
+        super().__init__(num_envs, seed=seed, device=device, **options)
+
+    def _place(self, rows, cols, r_min):
+        """Obstacles cols[i] of envs rows[i] at random in the ring r_min..clutter_radius around the robot."""
+        n = len(rows)
+        r = np.sqrt(self.rng.uniform(r_min**2, self.clutter_radius**2, n))
+        phi, yaw = self.rng.uniform(-np.pi, np.pi, (2, n))
+        m = self.obstacle_mocap[cols]
+        self.mocap_pos[rows, m, :2] = self.qpos[rows, :2] + r[:, None] * np.stack([np.cos(phi), np.sin(phi)], 1)
+        self.mocap_pos[rows, m, 2] = self.obstacle_radius[cols]
+        self.mocap_quat[rows, m] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1)
+        self.obstacle_yaw[rows, cols] = yaw
+
+    def _reset_rows(self, rows):
+        super()._reset_rows(rows)
+        k = len(self.obstacle_mocap)
+        self._place(np.repeat(rows, k), np.tile(np.arange(k), len(rows)), self.clutter_clear)
+        self.batch.forward(rows)
+
+    def _post_physics(self):
+        super()._post_physics()
+        far = np.linalg.norm(self.obstacles_xy() - self.qpos[:, None, :2], axis=-1) > self.clutter_radius
+        self._place(*np.nonzero(far), self.clutter_clear)  # takes effect at the next step's kinematics
+
+    def obstacles_xy(self):
+        return self.mocap_pos[:, self.obstacle_mocap, :2]
+
+    def terrain_height(self, xy, nearest=12):
+        """Height of the clutter under world points xy [N, ..., 2] near the robots: the top of the highest
+        capsule or ball there, from the `nearest` obstacles to each robot (~5 lie within 1.2 m)."""
+        shape, p = xy.shape[:-1], xy.reshape(len(xy), -1, 1, 2)  # [N, P, 1, 2]
+        c = self.obstacles_xy()
+        k = np.argpartition(np.sum((c - self.qpos[:, None, :2]) ** 2, -1), nearest - 1, 1)[:, :nearest]
+        c, yaw = np.take_along_axis(c, k[..., None], 1)[:, None], np.take_along_axis(self.obstacle_yaw, k, 1)
+        r, half = self.obstacle_radius[k][:, None], self.obstacle_half[k][:, None, :, None]  # [N, 1, k(, 1)]
+        u = np.stack([np.cos(yaw), np.sin(yaw)], -1)[:, None]  # axis directions [N, 1, k, 2]
+        t = np.clip(np.sum((p - c) * u, -1, keepdims=True), -half, half)
+        d2 = np.sum((p - c - t * u) ** 2, -1)  # squared distance to the obstacle's axis
+        h = np.where(d2 < r**2, r + np.sqrt(np.clip(r**2 - d2, 0, None)), 0.0)
+        return h.max(-1).reshape(shape)
+
+    def privileged(self):
+        return super().privileged() + [self.height_samples()]
+
+
+TASKS["Go2"], TASKS["Go2Stairs"], TASKS["Go2Clutter"] = Go2, Go2Stairs, Go2Clutter
 
 
 if __name__ == "__main__":  # last, so that every section's tasks are registered

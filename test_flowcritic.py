@@ -1068,20 +1068,20 @@ def test_go2_clutter_builds_steps_and_its_heights_are_the_obstacles():
     assert np.linalg.norm(env.obstacles_xy() - env.qpos[:, None, :2], axis=-1).max() <= env.clutter_radius
     env._reset_rows(np.arange(4))
     assert not np.allclose(env.obstacles_xy(), xy)
-    # Heights near the robot (the critic's grid) equal ray casts onto the obstacles.
+    # Heights equal ray casts onto the obstacles; near the robot (the critic's grid) the 12 nearest suffice.
     m, d, rng = env.model, _gmj.MjData(env.model), np.random.default_rng(0)
     d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = env.qpos[0], env.mocap_pos[0], env.mocap_quat[0]
     d.qpos[2] = 5.0  # the robot out of the rays' way
     _gmj.mj_forward(m, d)
-    near = env.obstacles_xy()[0][np.linalg.norm(env.obstacles_xy()[0] - env.qpos[0, :2], axis=-1) < 1.2]
-    pts = np.concatenate([near[rng.integers(0, len(near), 100)] + rng.normal(0, 0.03, (100, 2)),
-                          env.qpos[0, :2] + rng.uniform(-1, 1, (100, 2))])
-    h = env.terrain_height(np.broadcast_to(pts, (4,) + pts.shape).copy())[0]
+    pts = env.obstacles_xy()[0][rng.integers(0, n_obst, 200)] + rng.normal(0, 0.02, (200, 2))
+    h = env.terrain_height(np.broadcast_to(pts, (4,) + pts.shape).copy(), nearest=n_obst)[0]
     gid = np.zeros(1, np.int32)
     for (x, y), height in zip(pts, h):
         ray = _gmj.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
         assert abs(1.0 - ray - height) < 1e-9
     assert (h > 0).sum() > 50 and h.max() <= 0.04 + 1e-9
+    grid = env.qpos[:, None, :2] + rng.uniform(-0.9, 0.9, (4, 500, 2))
+    np.testing.assert_array_equal(env.terrain_height(grid), env.terrain_height(grid, nearest=n_obst))
 
 
 # ===================================================================== go2_deploy.py
