@@ -4,13 +4,19 @@
     python go2_deploy.py --cmd 0.5 0 0 --duration 20     # one constant (vx, vy, wz) command
     python go2_deploy.py --viewer                        # watch it, paced to the wall clock
     MUJOCO_GL=egl python go2_deploy.py --record go2.mp4  # offscreen video (needs imageio-ffmpeg)
+    python go2_deploy.py --terrain clutter --seed 3      # sticks and balls (<= 4 cm) strewn on the floor
+    python go2_deploy.py --terrain stairs --rise 0.15 --cmd 0.5 0 0 --duration 10   # 6 steps up
+    python go2_deploy.py --variants                      # one table: the script on every held-out model variant
+    python go2_deploy.py --terrain clutter --cmd 0.5 0 0 --trials 20   # one table: 20 clutter layouts
 
 The loop uses only what the robot's own controller has: the IMU (gyro, orientation), the joint encoders, the
 policy file and its metadata (observation layout and scales, default pose, PD gains, action scale, control
 rate). It imports nothing from the training code, and it maps joints and actuators by their Menagerie names,
 so any Go2 MJCF with torque (`motor`) actuators works. Physics and PD run at PHYSICS_HZ, the policy at the
 rate it was trained for. The base velocity in the summary is read from the simulator, for evaluation only.
-Not modelled: sensor noise and latency, motor dynamics; the fall check takes the floor to be at z = 0.
+Terrain (--terrain) is added to the --xml scene on the fly; a model variant (--variant, --variants) edits the
+loaded model (VARIANTS) and the motors (torque strength, gain errors, actuation latency).
+Not modelled: sensor noise, motor dynamics beyond those; the fall check ignores the clutter's height.
 """
 import contextlib
 import io
@@ -21,6 +27,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import mujoco
 import mujoco.viewer
@@ -46,6 +53,37 @@ OBS_TERM_DIMS = {"base_ang_vel": 3, "projected_gravity": 3, "command": 3,
                  "joint_pos": 12, "joint_vel": 12, "last_action": 12}
 REPO = Path(__file__).resolve().parent
 
+# --terrain clutter: the training task's obstacles (envs.GO2_CLUTTER, same sizes and density), fixed to the
+# floor over a disk around the start, none within CLUTTER_CLEAR of it; the layout is drawn from --seed.
+CLUTTER = [("stick", 14, (0.010, 0.020), (0.10, 0.30)), ("ball", 10, (0.010, 0.020), (0.0, 0.0))]
+CLUTTER_DENSITY, CLUTTER_RADIUS, CLUTTER_CLEAR = 24 / (math.pi * 2.5**2), 6.0, 0.5  # per m^2, m, m
+# --terrain stairs: STAIRS_STEPS solid steps of --rise up, straight ahead (+x) of the start, then a platform;
+# the first step's edge is 0.6-1.0 m ahead (drawn from --seed). steps_climbed = the highest step under the base.
+STAIRS_STEPS, STAIRS_TREAD, STAIRS_WIDTH, STAIRS_PLATFORM = 6, 0.3, 3.0, 2.0  # -, m, m, m
+
+# Held-out Go2 models (--variants): edits of the loaded model and of its motors, inside and at the edges of the
+# training ranges (envs.GO2_RANDOMIZATION), and two written from other published Go2 MJCFs (source keys of
+# shared/go2_facts.md). damping, frictionloss, armature: every leg joint; friction: every geom's sliding
+# friction; foot / body: the feet (spheres of the calves) / the robot's other geoms; added_mass (kg), com (m):
+# the base; strength, kp, kd: factors on the motors' torque and the PD gains they realise; latency: control
+# periods before a new joint target acts.
+VARIANTS = {
+    "as_loaded": {},
+    "menagerie": dict(damping=2.0, armature=0.01, frictionloss=0.2, cone="elliptic", impratio=100.0,  # MEN go2.xml
+                      foot=dict(condim=6, friction=(0.8, 0.02, 0.01), priority=1, solimp=(0.015, 1, 0.022)),
+                      body=dict(condim=1, friction=(0.6, 0.005, 0.0001))),
+    "unitree_rl_gym": dict(damping=0.001, armature=0.01, frictionloss=0.1, cone="pyramidal", impratio=1.0,
+                           friction=1.0),  # RLG-62 go2.xml: no <option>, default geoms (condim 3, friction 1)
+    "middle": dict(damping=1.5, frictionloss=0.2, armature=0.0125, friction=0.8, added_mass=0.5, com=(0.02, -0.02, 0.0),
+                   latency=0.5, cone="elliptic", impratio=10.0),
+    "edge_stiff_slippery": dict(damping=3.0, frictionloss=0.4, armature=0.02, friction=0.4, added_mass=1.0,
+                                com=(0.05, 0.05, -0.05), strength=0.9, kp=0.8, kd=1.2, latency=1.0,
+                                cone="elliptic", impratio=100.0),
+    "edge_free_light": dict(damping=0.0, frictionloss=0.0, armature=0.005, friction=1.25, added_mass=-1.0,
+                            com=(-0.05, -0.05, 0.05), strength=1.1, kp=1.2, kd=0.8, latency=0.0,
+                            cone="pyramidal", impratio=1.0),
+}
+
 
 @dataclass
 class Args:
@@ -69,6 +107,18 @@ class Args:
     """write an mp4 of the run to this new file (needs imageio-ffmpeg and an OpenGL backend, e.g. MUJOCO_GL=egl)"""
     physics_hz: int = PHYSICS_HZ
     """physics and PD rate; a multiple of the policy's control rate"""
+    terrain: Literal["flat", "clutter", "stairs"] = "flat"
+    """added to the --xml scene: nothing, sticks and balls up to 4 cm high, or 6 steps up (see --rise)"""
+    rise: float = 0.10
+    """stairs: height of each step (m)"""
+    seed: int = 0
+    """terrain draw: the clutter layout, the distance to the stairs"""
+    trials: int = 1
+    """runs with seeds --seed .. --seed + trials - 1, summarised in one table"""
+    variant: str | None = None
+    """run on this held-out model variant (VARIANTS in go2_deploy.py) of --xml"""
+    variants: bool = False
+    """run on every held-out model variant and print one table"""
 
 
 def lock_memory():
@@ -110,6 +160,16 @@ def check_args(args):
         raise DeployError(f"--cmd must be three finite numbers (vx vy wz), got {' '.join(map(str, args.cmd))}")
     if args.physics_hz < 1:
         raise DeployError(f"--physics-hz must be a positive rate, got {args.physics_hz}")
+    if not (math.isfinite(args.rise) and 0 < args.rise <= 0.3):
+        raise DeployError(f"--rise must be a step height in (0, 0.3] m, got {args.rise}")
+    if args.seed < 0 or args.trials < 1:
+        raise DeployError(f"--seed must be >= 0 and --trials >= 1, got {args.seed} and {args.trials}")
+    if args.variant is not None and args.variant not in VARIANTS:
+        raise DeployError(f"--variant {args.variant!r} is not one of {', '.join(VARIANTS)}")
+    if args.variants and args.variant is not None:
+        raise DeployError("--variants runs every variant; leave out --variant")
+    if (args.variants or args.trials > 1) and (args.viewer or args.record):
+        raise DeployError("--viewer and --record show one run; leave out --variants and --trials")
     if not Path(args.policy).is_file():
         raise DeployError(f"policy file not found: {args.policy}")
     if not Path(args.xml).is_file():
@@ -279,6 +339,9 @@ class Go2:
 
         self.collision_geoms = [g for g in range(model.ngeom) if self._on_robot(model, model.geom_bodyid[g])
                                 and (model.geom_contype[g] or model.geom_conaffinity[g])]
+        calves = {model.jnt_bodyid[j] for name, j in zip(GO2_JOINTS, joints) if "calf" in name}
+        self.feet = [g for g in self.collision_geoms if model.geom_bodyid[g] in calves
+                     and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE]
 
     def _on_robot(self, model, body):
         while body != 0 and body != self.base:
@@ -411,15 +474,76 @@ def print_table(rows):
           "shorter one, is left out as the transient)")
 
 
-def run(args):
-    check_args(args)
-    torch.set_num_threads(1)
-    policy, meta = load_policy(args.policy)
+def build_scene(args, seed):
+    """The --xml scene with --terrain added; returns the model and the stairs' step index under (x, y)."""
     try:
-        model = mujoco.MjModel.from_xml_path(args.xml)
+        spec = mujoco.MjSpec.from_file(args.xml)
     except Exception as e:
         raise DeployError(f"cannot load MJCF {args.xml}: {' '.join(str(e).split())}")
+    rng, world = np.random.default_rng(seed), spec.worldbody
+    ground = dict(contype=1, conaffinity=1, condim=3, friction=[1.0, 0.005, 0.0001], rgba=[0.6, 0.45, 0.3, 1])
+    step_under = None
+    if args.terrain == "clutter":
+        area = math.pi * (CLUTTER_RADIUS**2 - CLUTTER_CLEAR**2)
+        total = sum(count for _, count, *_ in CLUTTER)
+        for kind, count, (r0, r1), (l0, l1) in CLUTTER:
+            for _ in range(round(count / total * CLUTTER_DENSITY * area)):
+                r, half = rng.uniform(r0, r1), rng.uniform(l0, l1)
+                dist, phi, yaw = np.sqrt(rng.uniform(CLUTTER_CLEAR**2, CLUTTER_RADIUS**2)), *rng.uniform(-np.pi, np.pi, 2)
+                c, u = dist * np.array([np.cos(phi), np.sin(phi), 0]) + [0, 0, r], np.array([np.cos(yaw), np.sin(yaw), 0])
+                if half > 0:
+                    world.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0],
+                                   fromto=np.concatenate([c - half * u, c + half * u]), **ground)
+                else:
+                    world.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0, 0], pos=c, **ground)
+    elif args.terrain == "stairs":
+        x0 = rng.uniform(0.6, 1.0)
+        for k in range(1, STAIRS_STEPS + 1):
+            length = STAIRS_TREAD + (STAIRS_PLATFORM if k == STAIRS_STEPS else 0.0)
+            world.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[length / 2, STAIRS_WIDTH / 2, k * args.rise / 2],
+                           pos=[x0 + (k - 1) * STAIRS_TREAD + length / 2, 0, k * args.rise / 2], **ground)
+
+        def step_under(x, y):
+            k = math.floor((x - x0) / STAIRS_TREAD) + 1
+            return min(max(k, 0), STAIRS_STEPS) if abs(y) < STAIRS_WIDTH / 2 else 0
+    try:
+        return spec.compile(), step_under
+    except Exception as e:
+        raise DeployError(f"cannot load MJCF {args.xml}: {' '.join(str(e).split())}")
+
+
+def apply_variant(model, robot, variant):
+    """Edit the model to a VARIANTS entry (its motor factors act in the loop)."""
+    for key in ("damping", "frictionloss", "armature"):
+        if key in variant:
+            getattr(model, f"dof_{key}")[robot.dadr] = variant[key]
+    if "cone" in variant:
+        model.opt.cone = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}[
+            variant["cone"]]
+    if "impratio" in variant:
+        model.opt.impratio = variant["impratio"]
+    if "friction" in variant:
+        model.geom_friction[:, 0] = variant["friction"]
+    others = [g for g in robot.collision_geoms if g not in robot.feet]
+    for key, geoms in (("foot", robot.feet), ("body", others)):
+        for attr, value in variant.get(key, {}).items():
+            field = getattr(model, f"geom_{attr}")
+            if np.ndim(value):
+                field[geoms, :len(value)] = value
+            else:
+                field[geoms] = value
+    model.body_mass[robot.base] += variant.get("added_mass", 0.0)
+    model.body_ipos[robot.base] += variant.get("com", (0.0, 0.0, 0.0))
+    mujoco.mj_setConst(model, mujoco.MjData(model))
+
+
+def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
+    """One run of the control loop on the --xml scene (with --terrain and a variant); the summary dict."""
+    say = (lambda *a: None) if quiet else print
+    model, step_under = build_scene(args, seed)
     robot = Go2(model, meta["torque_limits"])
+    variant = VARIANTS[variant_name] if variant_name else {}
+    apply_variant(model, robot, variant)
     data = mujoco.MjData(model)
 
     control_dt = float(meta["control_dt"])
@@ -431,7 +555,8 @@ def run(args):
     n_ticks = segments[-1][2]
 
     default_q = np.asarray(meta["default_joint_pos"], dtype=np.float64)
-    kp, kd = float(meta["kp"]), float(meta["kd"])
+    kp, kd = float(meta["kp"]) * variant.get("kp", 1.0), float(meta["kd"]) * variant.get("kd", 1.0)
+    strength, delay = variant.get("strength", 1.0), round(variant.get("latency", 0.0) * decimation)
     action_scale, action_clip = float(meta["action_scale"]), float(meta["action_clip"])
     clamp_targets = args.clamp_targets or bool(meta.get("clamp_targets_to_joint_range", False))
     realtime = args.realtime or args.viewer
@@ -449,18 +574,19 @@ def run(args):
         camera.type, camera.trackbodyid = mujoco.mjtCamera.mjCAMERA_TRACKING, robot.base
         camera.distance, camera.elevation, camera.azimuth = 1.6, -20.0, 135.0
 
-    print(f"policy  {args.policy}  (env {meta.get('env')}, critic {meta.get('critic')}, "
-          f"step {meta.get('global_step')}, obs {meta['obs_dim']}, act {meta['act_dim']})")
-    print(f"model   {args.xml}  (IMU from {robot.imu_source})")
-    print(f"rates   physics/PD {args.physics_hz} Hz, policy {1 / control_dt:g} Hz; kp {kp:g}, kd {kd:g}, "
-          f"action scale {action_scale:g}; {'real time' if realtime else 'as fast as possible'}")
-    print(f"limits  torque hip/thigh/calf {'/'.join(f'{t:g}' for t in robot.torque_limits[:3])} N*m; "
-          f"fall at |roll| > {ROLL_LIMIT:g} or |pitch| > {PITCH_LIMIT:g} rad or base < {MIN_BASE_HEIGHT:g} m")
+    say(f"policy  {args.policy}  (env {meta.get('env')}, critic {meta.get('critic')}, "
+        f"step {meta.get('global_step')}, obs {meta['obs_dim']}, act {meta['act_dim']})")
+    say(f"model   {args.xml}  (IMU from {robot.imu_source}); terrain {args.terrain}"
+        + (f", rise {args.rise:g} m" if args.terrain == "stairs" else "") + (f"; variant {variant_name}" if variant_name else ""))
+    say(f"rates   physics/PD {args.physics_hz} Hz, policy {1 / control_dt:g} Hz; kp {kp:g}, kd {kd:g}, "
+        f"action scale {action_scale:g}; {'real time' if realtime else 'as fast as possible'}")
+    say(f"limits  torque hip/thigh/calf {'/'.join(f'{t:g}' for t in robot.torque_limits[:3])} N*m; "
+        f"fall at |roll| > {ROLL_LIMIT:g} or |pitch| > {PITCH_LIMIT:g} rad or base < {MIN_BASE_HEIGHT:g} m")
 
     robot.stand(model, data, default_q)
-    q_target = default_q.copy()
+    q_target = q_target_prev = default_q.copy()
     last_action = np.zeros(len(GO2_JOINTS))
-    fall, fall_tick = None, None
+    fall, fall_tick, steps_climbed = None, None, 0
     log_tick, log_vel = [], []
     inference_ms, tick_ms, overruns = [], [], 0
     if realtime:
@@ -479,13 +605,17 @@ def run(args):
                 if sub == 0:  # control tick: IMU + encoders -> observation -> policy -> joint targets
                     gyro, quat = robot.imu(data)
                     roll, pitch = roll_pitch(quat)
+                    x, y = data.qpos[robot.base_qadr:robot.base_qadr + 2]
+                    step = step_under(x, y) if step_under else 0
+                    height = robot.base_height(data) - step * args.rise * (step_under is not None)
                     if fall is None and data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
                         fall, fall_tick = "the simulation became unstable", tick
                     elif fall is None and (abs(roll) > ROLL_LIMIT or abs(pitch) > PITCH_LIMIT):
                         fall, fall_tick = f"roll {roll:+.2f} / pitch {pitch:+.2f} rad beyond limits", tick
-                    elif fall is None and robot.base_height(data) < MIN_BASE_HEIGHT:
-                        fall, fall_tick = f"base height {robot.base_height(data):.3f} m < {MIN_BASE_HEIGHT} m", tick
+                    elif fall is None and height < MIN_BASE_HEIGHT:
+                        fall, fall_tick = f"base height {height:.3f} m < {MIN_BASE_HEIGHT} m", tick
                     if fall is None:
+                        steps_climbed = max(steps_climbed, step)
                         obs = observation(meta, gyro, quat, command, q, qdot, last_action)
                         t0 = time.perf_counter()
                         with torch.inference_mode():
@@ -495,13 +625,13 @@ def run(args):
                             fall, fall_tick = "policy output is not finite", tick
                         else:
                             last_action = np.clip(action, -action_clip, action_clip)
-                            q_target = default_q + action_scale * last_action
+                            q_target_prev, q_target = q_target, default_q + action_scale * last_action
                             if clamp_targets:
                                 q_target = np.clip(q_target, robot.q_low, robot.q_high)
                     log_tick.append(tick)
                     log_vel.append(robot.base_velocity(data))
-                if fall is None:
-                    tau = kp * (q_target - q) - kd * qdot
+                if fall is None:  # a variant's latency: the previous target acts for the first `delay` substeps
+                    tau = strength * (kp * ((q_target_prev if sub < delay else q_target) - q) - kd * qdot)
                 else:  # damping mode
                     tau = -DAMPING_KD * qdot
                 robot.set_torques(data, np.clip(tau, -robot.torque_limits, robot.torque_limits))
@@ -535,20 +665,64 @@ def run(args):
             viewer.close()
     p50, p99 = np.percentile(inference_ms, [50, 99]) if inference_ms else (None, None)
     rows = segment_stats(segments, np.array(log_tick), np.array(log_vel).reshape(-1, 3), control_dt)
-    print_table(rows)
-    print(f"fall: {'no' if fall is None else f'yes at {fall_tick * control_dt:.2f} s, {fall}; then damping mode'}")
+    if not quiet:
+        print_table(rows)
+    say(f"fall: {'no' if fall is None else f'yes at {fall_tick * control_dt:.2f} s, {fall}; then damping mode'}")
+    if step_under:
+        say(f"stairs: climbed {steps_climbed} of {STAIRS_STEPS} steps of {args.rise:g} m")
     if inference_ms:
-        print(f"policy inference: p50 {p50:.3f} ms, p99 {p99:.3f} ms over {len(inference_ms)} calls")
-    print(f"simulated {data.time:.2f} s in {time.perf_counter() - t_start:.2f} s wall"
-          + (f"; {overruns} overruns of the {1e3 * control_dt:g} ms control period" if realtime else " (not paced)")
-          + f"; work per control period p50 {np.median(tick_ms):.2f} ms, max {np.max(tick_ms):.2f} ms")
-    result = {"fell": fall is not None, "sim_s": round(float(data.time), 4),
+        say(f"policy inference: p50 {p50:.3f} ms, p99 {p99:.3f} ms over {len(inference_ms)} calls")
+    say(f"simulated {data.time:.2f} s in {time.perf_counter() - t_start:.2f} s wall"
+        + (f"; {overruns} overruns of the {1e3 * control_dt:g} ms control period" if realtime else " (not paced)")
+        + f"; work per control period p50 {np.median(tick_ms):.2f} ms, max {np.max(tick_ms):.2f} ms")
+    result = {"fell": fall is not None, "sim_s": round(float(data.time), 4), "terrain": args.terrain,
               "segments": [{k: r[k] for k in ("cmd", "vel", "abs_err")} for r in rows],
               "inference_ms_p50": None if p50 is None else round(float(p50), 4),
               "inference_ms_p99": None if p99 is None else round(float(p99), 4), "overruns": overruns}
-    result = json_safe(result)
-    print(json.dumps(result, allow_nan=False))
-    return result
+    if step_under:
+        result["steps_climbed"] = steps_climbed
+    return json_safe(result)
+
+
+def print_runs_table(runs, args):
+    """One row per run (variant, seed): fall or not, then mean |error| (vx vy wz) per command segment."""
+    segs = [r["segments"] for _, _, r in runs][0]
+    head = " | ".join(f"{'cmd ' + ' '.join(f'{c:g}' for c in s['cmd']):^20}" for s in segs)
+    stairs = args.terrain == "stairs"
+    print(f"\n{'variant':>20} {'seed':>4} | {'fell':^4} |" + (f" {'steps':^5} |" if stairs else "") + f" {head}")
+    print(f"{'':>20} {'':>4} | {'':4} |" + (f" {'':5} |" if stairs else "")
+          + " " + " | ".join(f"{'vx':>6} {'vy':>6} {'wz':>6}" for _ in segs))
+    for name, seed, r in runs:
+        errs = " | ".join(" ".join(f"{e:6.2f}" if e is not None else f"{'-':>6}" for e in s["abs_err"])
+                          for s in r["segments"])
+        print(f"{name:>20} {seed:>4} | {'yes' if r['fell'] else 'no':^4} |"
+              + (f" {r['steps_climbed']:^5} |" if stairs else "") + f" {errs}")
+    falls = sum(r["fell"] for *_, r in runs)
+    print(f"(mean |error| over each command segment after its first {TRANSIENT_S:g} s, body frame, m/s and rad/s; "
+          f"terrain {args.terrain}" + (f", rise {args.rise:g} m" if stairs else "") + f"); falls {falls}/{len(runs)}")
+    if stairs:
+        climbed = [r["steps_climbed"] for *_, r in runs]
+        print(f"steps climbed: mean {np.mean(climbed):.1f} of {STAIRS_STEPS}; "
+              f">= 5 in {np.mean(np.array(climbed) >= 5):.0%}, >= 3 in {np.mean(np.array(climbed) >= 3):.0%} of runs")
+
+
+def run(args):
+    check_args(args)
+    torch.set_num_threads(1)
+    policy, meta = load_policy(args.policy)
+    names = list(VARIANTS) if args.variants else [args.variant]
+    seeds = range(args.seed, args.seed + args.trials)
+    if len(names) == 1 and len(seeds) == 1:
+        result = simulate(args, policy, meta, names[0], args.seed)
+        print(json.dumps(result, allow_nan=False))
+        return result
+    runs = [(name or "as_loaded", seed, simulate(args, policy, meta, name, seed, quiet=True))
+            for name in names for seed in seeds]
+    print(f"policy  {args.policy}  (step {meta.get('global_step')}); model {args.xml}")
+    print_runs_table(runs, args)
+    results = [{"variant": name, "seed": seed, **r} for name, seed, r in runs]
+    print(json.dumps(results, allow_nan=False))
+    return results
 
 
 if __name__ == "__main__":

@@ -1157,15 +1157,16 @@ def _deploy_obs(model, qpos, qvel, meta, command, last_action):
     return go2_deploy.observation(meta, gyro, quat, command, q, qdot, last_action)
 
 
-def _go2_env_without_noise(randomize=True):
+def _go2_env_without_noise(randomize=True, name="Go2"):
     if _go2_task() is None:
         pytest.skip("envs.py has no Go2 task yet")
     import envs
-    return envs.make("Go2", num_envs=1, seed=0, noise=False, randomize=randomize)
+    return envs.make(name, num_envs=1, seed=0, noise=False, randomize=randomize)
 
 
-def test_deploy_observation_equals_training_env_observation():
-    env = _go2_env_without_noise()
+@pytest.mark.parametrize("name", ["Go2", "Go2Clutter", "Go2Stairs"])
+def test_deploy_observation_equals_training_env_observation(name):
+    env = _go2_env_without_noise(name=name)
     meta = {**_go2_metadata(), **env.export_metadata()}
     go2_deploy.check_metadata(meta)
     rng = np.random.default_rng(0)
@@ -1240,11 +1241,66 @@ def test_deploy_two_second_run_emits_json(tmp_path):
     p = _dsp.run([*_DEPLOY, "--policy", policy, "--duration", "2"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     out = _dj.loads(p.stdout.strip().splitlines()[-1])
-    assert set(out) == {"fell", "sim_s", "segments", "inference_ms_p50", "inference_ms_p99", "overruns"}
+    assert set(out) == {"fell", "sim_s", "terrain", "segments", "inference_ms_p50", "inference_ms_p99", "overruns"}
+    assert out["terrain"] == "flat"
     assert not out["fell"] and abs(out["sim_s"] - 2.0) < 1e-6 and out["overruns"] == 0
     assert [s["cmd"] for s in out["segments"]] == [list(go2_deploy.DEFAULT_SCRIPT[0][0])]
     assert all(len(s["vel"]) == 3 and len(s["abs_err"]) == 3 for s in out["segments"])
     assert 0 < out["inference_ms_p50"] <= out["inference_ms_p99"]
+
+
+def _deploy_args(tmp_path, **kw):
+    return go2_deploy.Args(policy=_untrained_policy(tmp_path / "policy.pt"), **kw)
+
+
+def test_deploy_terrains_build_and_step(tmp_path):
+    flat = _dmj.MjModel.from_xml_path(str(_DROOT / "assets/go2/scene.xml"))
+    for terrain, extra in (("clutter", None), ("stairs", 6)):
+        args = _deploy_args(tmp_path, terrain=terrain, rise=0.12, cmd=(0.5, 0.0, 0.0), duration=0.5)
+        model, step_under = go2_deploy.build_scene(args, seed=1)
+        added = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0][1:]  # after the floor
+        if terrain == "clutter":  # the training task's obstacles: same kinds, sizes and density
+            assert [k[:4] for k in go2_deploy.CLUTTER] == [k[:4] for k in _genvs.GO2_CLUTTER]
+            assert 100 < len(added) < 160 and 2 * model.geom_rbound[added].min() >= 0.02
+            tops = model.geom_pos[added, 2] + model.geom_size[added, 0]
+            assert tops.max() <= 0.04 + 1e-9 and np.all(np.linalg.norm(model.geom_pos[added, :2], axis=1) > 0.5)
+            assert not np.allclose(go2_deploy.build_scene(args, seed=2)[0].geom_pos[added], model.geom_pos[added])
+        else:
+            assert len(added) == extra and np.isclose(model.geom_pos[added, 2] + model.geom_size[added, 2],
+                                                      0.12 * np.arange(1, 7)).all()
+            first = model.geom_pos[added[0], 0] - model.geom_size[added[0], 0]
+            assert (step_under(first - 0.01, 0), step_under(first + 0.01, 0), step_under(first + 5, 0)) == (0, 1, 6)
+        assert model.nq == flat.nq and model.nu == flat.nu
+        result = go2_deploy.run(args)
+        assert result["terrain"] == terrain and ("steps_climbed" in result) == (terrain == "stairs")
+        assert result["sim_s"] == pytest.approx(0.5)
+
+
+def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
+    base = go2_deploy.build_scene(_deploy_args(tmp_path), 0)[0]
+    robot = go2_deploy.Go2(base, [23.7, 23.7, 35.55] * 4)
+    assert len(robot.feet) == 4 and {base.geom(g).name for g in robot.feet} == {f"{l}_foot" for l in _GO2_LEGS}
+    men = go2_deploy.build_scene(_deploy_args(tmp_path), 0)[0]
+    go2_deploy.apply_variant(men, robot, go2_deploy.VARIANTS["menagerie"])  # Menagerie go2.xml's values
+    assert (men.opt.cone, men.opt.impratio) == (_dmj.mjtCone.mjCONE_ELLIPTIC, 100)
+    np.testing.assert_allclose(men.dof_damping[robot.dadr], 2.0)
+    np.testing.assert_allclose(men.dof_frictionloss[robot.dadr], 0.2)
+    assert np.all(men.geom_condim[robot.feet] == 6) and np.all(men.geom_priority[robot.feet] == 1)
+    np.testing.assert_allclose(men.geom_friction[robot.feet], [[0.8, 0.02, 0.01]] * 4)
+    # Every variant's parameters lie inside the training ranges, and every variant runs in the deploy loop.
+    ranges = _genvs.GO2_RANDOMIZATION
+    for name, v in go2_deploy.VARIANTS.items():
+        for key, table in (("damping", "joint_damping"), ("frictionloss", "joint_friction"), ("armature", "armature"),
+                           ("friction", "friction"), ("added_mass", "added_mass"), ("kp", "kp_factor"),
+                           ("kd", "kd_factor"), ("strength", "motor_strength"), ("latency", "latency")):
+            if key in v:
+                assert ranges[table][0] <= v[key] <= ranges[table][1], (name, key)
+        assert all(abs(c) <= ranges["com_x"][1] for c in v.get("com", ()))
+        assert 1 <= v.get("impratio", 10) <= 100
+    results = go2_deploy.run(_deploy_args(tmp_path, variants=True, duration=0.3))
+    assert [r["variant"] for r in results] == list(go2_deploy.VARIANTS) and all(r["sim_s"] > 0 for r in results)
+    table = capsys.readouterr().out
+    assert all(name in table for name in go2_deploy.VARIANTS) and "falls" in table
 
 
 def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
@@ -1384,6 +1440,14 @@ BAD_CLI = [
     ("go2_deploy.py", ["--record", "{tmp}/video.avi"]),
     ("go2_deploy.py", ["--record", "{tmp}/no/such/folder/video.mp4"]),
     ("go2_deploy.py", ["--viewer"]),  # run without a display
+    ("go2_deploy.py", ["--terrain", "mud"]),
+    ("go2_deploy.py", ["--terrain", "stairs", "--rise", "0"]),
+    ("go2_deploy.py", ["--rise", "nan"]),
+    ("go2_deploy.py", ["--trials", "0"]),
+    ("go2_deploy.py", ["--seed", "-1"]),
+    ("go2_deploy.py", ["--variant", "no_such_robot"]),
+    ("go2_deploy.py", ["--variants", "--variant", "menagerie"]),
+    ("go2_deploy.py", ["--variants", "--record", "{tmp}/v.mp4"]),  # one run to film, not a table
     ("toy.py", ["--seeds", "0"]),
     ("toy.py", ["--hidden"]),
     ("toy.py", ["--trunc-m", "10"]),
