@@ -129,12 +129,13 @@ CRITICS = ("flow", "mse", "avc", "cve", "qd")
 # batches give 1,464 gradient steps in 3M env steps. The cpu preset is CleanRL's ppo_continuous_action
 # budget (2048-step batches, 10 epochs x 32 minibatches, lr 3e-4 annealed, 64x64 actor), stepped as 8
 # batched envs x 256 steps instead of 1 env x 2048, for 1M steps; every FlowCritic setting (n, m,
-# delta, alpha, ODE steps) stays at Table I. Why each value: README, "A configuration for a CPU".
+# delta, alpha, ODE steps) stays at Table I. One thread: these small matmuls gain nothing from a second
+# one, and two threads per process run ~7x slower when other processes share the cores. README: "Two presets".
 PRESETS = {
     "paper": {},
     "cpu": dict(total_timesteps=1_000_000, num_envs=8, num_steps=256, update_epochs=10, num_minibatches=32,
                 learning_rate=3e-4, anneal_lr=True, max_grad_norm=0.5, actor_hidden=(64, 64),
-                critic_hidden=(256, 256), eval_every=50_000),
+                critic_hidden=(256, 256), eval_every=50_000, threads=1),
 }
 # What a resumed run may change: where and how it runs, not what it computes.
 RUNTIME_FIELDS = {"total_timesteps", "threads", "cuda", "checkpoint_every", "eval_every", "eval_episodes",
@@ -658,6 +659,13 @@ def mean_last_tenth(points, global_step):
 
 # ----------------------------------------------------------------------------- training (Algorithm 1)
 
+
+def threading_is_main():
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
 def train(args, max_iterations=None, quiet=False, iter_times=None):
     check_args(args)
     if args.threads:
@@ -944,12 +952,6 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f)
     return summary
-
-
-def threading_is_main():
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
 
 
 # ----------------------------------------------------------------------------- benchmark

@@ -247,10 +247,10 @@ def main(args: Args):
         point, field = train(args, seed)
         est = evaluate(args, point, field, grid)
         for key, v in est.items():
-            if " cov " in key or " std " in key:
+            if " cov " in key:  # median: the mean is dominated by the states where |mu| ~ 0 (Eq. 25)
+                rows = {f"{key} (median)": v}
+            elif " std " in key:
                 rows = {f"{key} (mean)": v}
-                if " cov " in key:
-                    rows[f"{key} (median)"] = v
             else:
                 rows = {f"|err| {key}": (v - truth).abs(), f"bias {key}": v - truth}
             for row, val in rows.items():
