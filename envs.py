@@ -3,6 +3,7 @@
     envs = make("Ant", num_envs=1024, seed=0)   # built-in: Ant, Humanoid, HalfCheetah, Hopper, Walker2d
     envs = make("Pusher-v5", num_envs=8)        # any other Gymnasium id runs through Gymnasium's vector env
     envs = make("Go2", 64, randomize=False)     # a task's settings as options; bad ones raise ValueError first
+    envs = make("Go2Clutter", 512)              # also Go2Stairs: the Go2 tasks, domain randomisation on
     python envs.py --bench --env Ant --num-envs 1024
 
 The built-in tasks reproduce Gymnasium's <Name>-v5 at default arguments (same XML from the installed
@@ -1050,8 +1051,8 @@ class Go2(MujocoVecEnv):
         self.base_id = m.body("base").id
         nominal = {"joint_damping": m.dof_damping[6], "joint_friction": m.dof_frictionloss[6],
                    "armature": m.dof_armature[6], "friction": m.geom_friction[:, 0].max(),
-                   "kp_factor": 1.0, "kd_factor": 1.0, "motor_strength": 1.0, "log10_impratio": np.log10(m.opt.impratio),
-                   "elliptic_cone": float(m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC)}
+                   "kp_factor": 1.0, "kd_factor": 1.0, "motor_strength": 1.0,
+                   "log10_impratio": np.log10(m.opt.impratio), "elliptic_cone": float(m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC)}
         for k, v in self.params.items():  # the model's own values until randomize draws new ones
             v[:] = nominal.get(k, 0.0)
         if self.randomize:  # per-env copies of the model and option fields that _randomize_model draws
@@ -1127,7 +1128,8 @@ class Go2(MujocoVecEnv):
         # With latency, the previous target stays in force for the first round(latency * frame_skip) substeps.
         self.last_action = action
         p = {k: v[:, None] for k, v in self.params.items()}
-        new_target, kp, kd = GO2_DEFAULT_Q + self.action_scale * action, self.kp * p["kp_factor"], self.kd * p["kd_factor"]
+        new_target = GO2_DEFAULT_Q + self.action_scale * action
+        kp, kd = self.kp * p["kp_factor"], self.kd * p["kd_factor"]
         delay = np.round(p["latency"] * self.frame_skip)
         failed = np.zeros(self.num_envs, dtype=bool)
         for sub in range(self.frame_skip):

@@ -489,8 +489,10 @@ def build_scene(args, seed):
         for kind, count, (r0, r1), (l0, l1) in CLUTTER:
             for _ in range(round(count / total * CLUTTER_DENSITY * area)):
                 r, half = rng.uniform(r0, r1), rng.uniform(l0, l1)
-                dist, phi, yaw = np.sqrt(rng.uniform(CLUTTER_CLEAR**2, CLUTTER_RADIUS**2)), *rng.uniform(-np.pi, np.pi, 2)
-                c, u = dist * np.array([np.cos(phi), np.sin(phi), 0]) + [0, 0, r], np.array([np.cos(yaw), np.sin(yaw), 0])
+                dist = np.sqrt(rng.uniform(CLUTTER_CLEAR**2, CLUTTER_RADIUS**2))
+                phi, yaw = rng.uniform(-np.pi, np.pi, 2)
+                c = dist * np.array([np.cos(phi), np.sin(phi), 0]) + [0, 0, r]  # lying on the floor
+                u = np.array([np.cos(yaw), np.sin(yaw), 0])
                 if half > 0:
                     world.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0],
                                    fromto=np.concatenate([c - half * u, c + half * u]), **ground)
@@ -577,7 +579,8 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
     say(f"policy  {args.policy}  (env {meta.get('env')}, critic {meta.get('critic')}, "
         f"step {meta.get('global_step')}, obs {meta['obs_dim']}, act {meta['act_dim']})")
     say(f"model   {args.xml}  (IMU from {robot.imu_source}); terrain {args.terrain}"
-        + (f", rise {args.rise:g} m" if args.terrain == "stairs" else "") + (f"; variant {variant_name}" if variant_name else ""))
+        + (f", rise {args.rise:g} m" if args.terrain == "stairs" else "")
+        + (f"; variant {variant_name}" if variant_name else ""))
     say(f"rates   physics/PD {args.physics_hz} Hz, policy {1 / control_dt:g} Hz; kp {kp:g}, kd {kd:g}, "
         f"action scale {action_scale:g}; {'real time' if realtime else 'as fast as possible'}")
     say(f"limits  torque hip/thigh/calf {'/'.join(f'{t:g}' for t in robot.torque_limits[:3])} N*m; "
