@@ -1383,12 +1383,15 @@ def test_toy_quick_run_reports_what_it_computes_and_shows_the_known_structure(tm
     def region_means(value):  # mean over each region's states, then over the seeds, as the JSON
         return {r: float(np.mean([value(e)[m].mean() for e in est])) for r, m in masks.items()}
 
+    def region_medians(value):  # median over each region's states, then the mean over the seeds
+        return {r: float(np.mean([value(e)[m].median() for e in est])) for r, m in masks.items()}
+
     def err(key):
         return region_means(lambda e: (e[key] - truth).abs())
 
     assert result == {"err_point": pytest.approx(err("point"), rel=1e-4),
                       "err_flow": pytest.approx(err("flow n=10 m=1"), rel=1e-4),
-                      "cov": pytest.approx(region_means(lambda e: e["flow cov n=10"]), rel=1e-4)}
+                      "cov_median": pytest.approx(region_medians(lambda e: e["flow cov n=10"]), rel=1e-4)}
     # Known structure (6 pairs of seeds gave: std ratio 6-8, median/MSE 0.24-0.51, errors/baseline <= 0.38):
     std, median = region_means(lambda e: e["flow std n=10"]), err("flow median n=10")
     assert std["noisy"] > 3 * std["quiet"]  # the flow puts its spread where the reward noise is (3.65 vs 0.01)

@@ -283,7 +283,7 @@ def main(args: Args):
         return {k: float(v) if np.isfinite(v) else None for k, v in zip(names, np.array(stats[row]).mean(0))}
 
     result = {"err_point": summary("|err| point"), "err_flow": summary(f"|err| {main_flow}"),
-              "cov": summary(f"flow cov n={args.n_samples} (mean)")}
+              "cov_median": summary(f"flow cov n={args.n_samples} (median)")}
     print(json.dumps(result, allow_nan=False))
     return result
 
