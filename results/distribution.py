@@ -30,7 +30,7 @@ def main():
     p.add_argument("--rollouts", type=int, default=32, help="Monte-Carlo rollouts per state")
     p.add_argument("--horizon", type=int, default=500, help="rollout steps (gamma^horizon of the return is bootstrapped)")
     p.add_argument("--samples", type=int, default=1000, help="critic samples per state")
-    p.add_argument("--out", default=os.path.join(ROOT, "results"), help="folder for distribution.png / .json")
+    p.add_argument("--out", default=os.path.join(ROOT, "results"), help="folder for distribution_{env}.png / .json")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
     if min(a.states, a.rollouts, a.horizon, a.samples) < 2:
@@ -140,8 +140,8 @@ def main():
     fig.suptitle(f"{args.env}, FlowCritic at {ckpt['global_step']:,} steps: {a.states} states, "
                  f"{a.rollouts} rollouts each, {a.samples} critic samples", fontsize=10)
     fig.tight_layout()
-    fig.savefig(os.path.join(a.out, "distribution.png"), dpi=110)
-    with open(os.path.join(a.out, "distribution.json"), "w") as f:
+    fig.savefig(os.path.join(a.out, f"distribution_{args.env}.png"), dpi=110)
+    with open(os.path.join(a.out, f"distribution_{args.env}.json"), "w") as f:
         json.dump(res, f, indent=1)
 
 
