@@ -42,12 +42,14 @@ PARTS = ("main", "baselines", "ablations", "table1")
 
 def grid(tasks, seeds_main, seeds_base, parts=PARTS):
     """(env, critic, variant, seed) in the order they run: flow and mse on every task and seed first,
-    except that the first seed of the ablations runs right after the first seed of flow and mse (it is
-    what says why FlowCritic loses where it does)."""
+    except that the first seed of the ablations runs right after flow and mse on the ablation task
+    (it is what says why FlowCritic loses there)."""
     abl = lambda seeds: [(ABLATION_TASK, "flow", v, s) for s in seeds for v in ABLATIONS if ABLATION_TASK in tasks]
     main = lambda seeds: [(t, c, "cpu", s) for s in seeds for t in tasks for c in ("flow", "mse")]
+    first = [j for j in main(seeds_main[:1]) if j[0] == ABLATION_TASK]
     jobs = {
-        "main": main(seeds_main[:1]) + (abl(seeds_base[:1]) if "ablations" in parts else []) + main(seeds_main[1:]),
+        "main": first + (abl(seeds_base[:1]) if "ablations" in parts else [])
+        + [j for j in main(seeds_main) if j not in first],
         "baselines": [(t, c, "cpu", s) for s in seeds_base for t in tasks for c in ("avc", "cve", "qd")],
         "ablations": abl(seeds_base[1:]) if "main" in parts else abl(seeds_base),
         "table1": [(t, c, "table1", s) for s in seeds_base for t in tasks[:2] for c in ("flow", "mse")],
@@ -107,15 +109,21 @@ def record(job, run_dir, out):
     return row
 
 
+def run_dir_of(job, runs_dir):
+    env, critic, variant, seed = job
+    return os.path.join(runs_dir, variant, f"{env}_{critic}_s{seed}")
+
+
 def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
     done = {key(r) for r in read_csv(os.path.join(out, "runs.csv"))}
     todo = [j for j in jobs if j not in done]
+    todo.sort(key=lambda j: not os.path.isfile(os.path.join(run_dir_of(j, runs_dir), "checkpoint.pt")))  # resume first
     print(f"{len(jobs) - len(todo)} of {len(jobs)} runs done; {len(todo)} to run, {n_jobs} at a time", flush=True)
     running = {}
     while todo or running:
         while todo and len(running) < n_jobs:
             job = todo.pop(0)
-            run_dir = os.path.join(runs_dir, job[2], f"{job[0]}_{job[1]}_s{job[3]}")
+            run_dir = run_dir_of(job, runs_dir)
             if os.path.isfile(os.path.join(run_dir, "summary.json")) and not os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
                 raise SystemExit(f"error: {run_dir} has a summary but no checkpoint; remove it or record it by hand")
             os.makedirs(run_dir, exist_ok=True)
