@@ -235,14 +235,16 @@ def plot_ablations(rows, path, task=ABLATION_TASK):
              and int(r["seed"]) <= 3 and r["eval_return"] not in ("", "None")] for v, c, _ in order]
     if sum(map(len, vals[1:4])) == 0:
         return False
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    ax.bar(range(len(order)), [np.mean(v) if v else 0 for v in vals], yerr=[np.std(v) if v else 0 for v in vals],
-           capsize=4, color=["C0", "C1", "C2", "C3", "C7"])
+    fig, ax = plt.subplots(figsize=(6.5, 3.2))
     for i, v in enumerate(vals):
-        ax.scatter([i] * len(v), v, color="k", s=8, zorder=3)
-    ax.set_xticks(range(len(order)), [o[2] for o in order], fontsize=8)
+        if v:
+            ax.bar(i, np.mean(v), yerr=np.std(v), capsize=4, color=["C0", "C1", "C2", "C3", "C7"][i])
+            ax.scatter([i] * len(v), v, color="k", s=8, zorder=3)
+        else:
+            ax.text(i, 0, "not run yet", ha="center", va="bottom", fontsize=8, rotation=90)
+    ax.set_xticks(range(len(order)), [f"{o[2]}\n({len(v)} seeds)" for o, v in zip(order, vals)], fontsize=7)
     ax.set_ylabel(f"{task} evaluation return")
-    ax.set_title(f"Ablations, {task}, seeds 1-3, 1M steps")
+    ax.set_title(f"Ablations on {task}, 1M steps, mean ± std over seeds (dots: seeds)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
