@@ -689,7 +689,7 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
 
 def print_runs_table(runs, args):
     """One row per run (variant, seed): fall or not, then mean |error| (vx vy wz) per command segment."""
-    segs = [r["segments"] for _, _, r in runs][0]
+    segs = max((r["segments"] for _, _, r in runs), key=len)  # a run that fell has fewer
     head = " | ".join(f"{'cmd ' + ' '.join(f'{c:g}' for c in s['cmd']):^20}" for s in segs)
     stairs = args.terrain == "stairs"
     print(f"\n{'variant':>20} {'seed':>4} | {'fell':^4} |" + (f" {'steps':^5} |" if stairs else "") + f" {head}")
