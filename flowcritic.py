@@ -19,6 +19,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 import warnings
 from dataclasses import asdict, dataclass, replace
@@ -660,12 +661,6 @@ def mean_last_tenth(points, global_step):
 # ----------------------------------------------------------------------------- training (Algorithm 1)
 
 
-def threading_is_main():
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
-
-
 def train(args, max_iterations=None, quiet=False, iter_times=None):
     check_args(args)
     if args.threads:
@@ -772,7 +767,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
     def on_signal(signum, frame):
         stop.append(signum)
     handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} \
-        if threading_is_main() else {}
+        if threading.current_thread() is threading.main_thread() else {}
 
     next_obs, next_cobs = env.reset(), env.critic_obs()
     start_time, start_step = time.time(), global_step
