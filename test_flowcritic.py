@@ -384,7 +384,8 @@ def _tiny_args(tmp_path, **kw):
     from dataclasses import replace
 
     args = fc.Args(env="Hopper", num_envs=4, num_steps=32, num_minibatches=2, update_epochs=1, actor_hidden=(16, 16),
-                   critic_hidden=(16, 16), total_timesteps=512, eval_every=0, threads=1, run_dir=str(tmp_path))
+                   critic_hidden=(16, 16), total_timesteps=512, eval_every=0, threads=1, run_dir=str(tmp_path),
+                   bf16="off")  # not auto: a timing check must not decide between two runs compared bit for bit
     return replace(args, **kw)
 
 
