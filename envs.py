@@ -918,6 +918,7 @@ GO2_OBS_SCALES = {"base_ang_vel": [0.25] * 3, "projected_gravity": [1.0] * 3, "c
 # legged_gym noise_scales (uniform, in raw units; multiplied by the obs scale like legged_gym does).
 GO2_OBS_NOISE = {"base_ang_vel": 0.2, "projected_gravity": 0.05, "command": 0.0, "joint_pos": 0.01,
                  "joint_vel": 1.5, "last_action": 0.0}
+GO2_FRAME_DIM = sum(len(s) for s in GO2_OBS_SCALES.values())  # 45
 GO2_OBS_NOISE_VEC = np.concatenate([GO2_OBS_NOISE[k] * np.array(s) for k, s in GO2_OBS_SCALES.items()])
 
 # Domain randomisation: what differs between published Go2 models and the real robot, drawn uniformly per env
@@ -1026,13 +1027,19 @@ class Go2(MujocoVecEnv):
     spawn_height = 0.36  # legged_gym: 0.42, from where 40% of robots land kneeling at kp 20 (0.36: 26%)
     max_roll, max_pitch = 0.8, 1.0
     push_interval_steps, push_velocity = 750, 1.0
+    # Policy observation frames: the current one, then the history - 1 before it (what the policy saw, noise
+    # included; at an episode start the current frame repeated). With joint damping 0-3 a single frame cannot
+    # tell a stiff joint from a free one; a few frames of action and response can (RMA, HIMLoco).
+    history = 1
 
-    positive_options = MujocoVecEnv.positive_options + ("command_resample_steps", "push_interval_steps")
+    positive_options = MujocoVecEnv.positive_options + ("command_resample_steps", "push_interval_steps", "history")
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
-        self.check_args(num_envs, seed, device, **options)  # before the buffers below are sized
+        opts = self.check_args(num_envs, seed, device, **options)  # before the buffers below are sized
         self.rng = np.random.default_rng(seed)
         n = num_envs
+        self.past = np.zeros((n, opts.get("history", self.history) - 1, GO2_FRAME_DIM))  # newest first
+        self.fresh = np.ones(n, dtype=bool)  # episode just started: no frames before the current one
         self.commands, self.origin = np.zeros((n, 3)), np.zeros((n, 3))
         self.last_action, self.tau = np.zeros((n, 12)), np.zeros((n, 12))
         self.air_time, self.last_contact = np.zeros((n, 4)), np.zeros((n, 4), dtype=bool)
@@ -1104,6 +1111,10 @@ class Go2(MujocoVecEnv):
                 "command": self.commands, "joint_pos": self.joint_pos - GO2_DEFAULT_Q,
                 "joint_vel": self.joint_vel, "last_action": self.last_action}
 
+    def set_state(self, qpos, qvel):
+        self.fresh[:] = True  # a new state: the frames before it are not its history
+        return super().set_state(qpos, qvel)
+
     def clean_observation(self):
         return np.concatenate([v * np.array(GO2_OBS_SCALES[k]) for k, v in self.obs_terms().items()], 1)
 
@@ -1111,7 +1122,11 @@ class Go2(MujocoVecEnv):
         obs = self.clean_observation()
         if self.noise:
             obs = obs + self.rng.uniform(-1, 1, obs.shape) * GO2_OBS_NOISE_VEC
-        return obs
+        if self.history == 1:
+            return obs
+        self.past[self.fresh] = obs[self.fresh, None]
+        self.fresh[:] = False
+        return np.concatenate([obs, self.past.reshape(len(obs), -1)], 1)
 
     def privileged(self):
         return [self.base_lin_vel * 2.0, self.foot_contacts.astype(float), np.stack(list(self.params.values()), 1)]
@@ -1121,6 +1136,8 @@ class Go2(MujocoVecEnv):
 
     # ------------------------------------------------------------------ physics
     def pre_step(self):
+        if self.history > 1:  # the frame the policy acts on becomes the newest past one
+            self.past = np.concatenate([self._obs[:, None, :GO2_FRAME_DIM], self.past[:, :-1]], 1)
         return {"qd": self.joint_vel.copy(), "action": self.last_action.copy()}
 
     def physics_step(self, action):
@@ -1250,6 +1267,7 @@ class Go2(MujocoVecEnv):
         self.commands[rows] = self._sample_commands(n)
         self.last_action[rows], self.target[rows] = 0.0, GO2_DEFAULT_Q
         self.air_time[rows], self.last_contact[rows] = 0.0, False
+        self.fresh[rows] = True
         self.ep_return[rows] = 0.0
         self.ep_length[rows] = 0
 
@@ -1259,7 +1277,8 @@ class Go2(MujocoVecEnv):
                 "action_scale": self.action_scale, "action_clip": self.action_clip,
                 "clamp_targets_to_joint_range": False,  # the PD acts on the unclamped target, as in legged_gym
                 "control_dt": self.dt, "sim_dt": float(self.model.opt.timestep),
-                "obs_terms": [{"name": k, "dim": len(s), "scale": list(s)} for k, s in GO2_OBS_SCALES.items()]}
+                "obs_terms": [{"name": k, "dim": len(s), "scale": list(s)} for k, s in GO2_OBS_SCALES.items()],
+                "obs_history": self.history}
 
 
 STAIRS_LEVELS, STAIRS_TILE, STAIRS_PLATFORM, STAIRS_TREAD, STAIRS_STEPS, STAIRS_WIDTH = 10, 6.0, 1.0, 0.3, 6, 16.0

@@ -110,6 +110,12 @@ class Args:
     """evaluate the deterministic policy every this many env steps (the paper: 200k; 0: never)"""
     eval_episodes: int = 10
     """episodes per evaluation, one per evaluation env, run in parallel"""
+    init_from: Optional[str] = None
+    """start a new run from a trained actor: a checkpoint.pt (its actor, critic and normalisers) or an exported
+    policy.pt (actor mean and observation normaliser); optimisers and step count start fresh. Where this run's
+    policy observation holds more history frames than the source's, the new frames' weights start at zero"""
+    init_std: float = 1.0
+    """initial exploration std of the actor (rsl_rl's init_noise_std), also with --init-from"""
     resume: Optional[str] = None
     """checkpoint to continue from, in its own folder; run-time flags (--total-timesteps, --threads, --run-dir, ...) may change"""
     run_dir: Optional[str] = None
@@ -183,10 +189,10 @@ class Normalizer(nn.Module):
 class Actor(nn.Module):
     """Gaussian policy: Tanh MLP mean, state-independent log-std."""
 
-    def __init__(self, obs_dim, act_dim, hidden):
+    def __init__(self, obs_dim, act_dim, hidden, init_std=1.0):
         super().__init__()
         self.mean = mlp([obs_dim, *hidden, act_dim], nn.Tanh, out_std=0.01)
-        self.logstd = nn.Parameter(torch.zeros(act_dim))
+        self.logstd = nn.Parameter(torch.full((act_dim,), math.log(init_std)))
 
     def dist(self, obs):
         mean = self.mean(obs)
@@ -526,6 +532,49 @@ def load_checkpoint(path):
     return ckpt
 
 
+def load_init(path):
+    """--init-from: {"actor_mean", "obs_norm"} state dicts, plus "critic", "cobs_norm" and "critic_kind" from
+    a checkpoint (None from an exported policy)."""
+    if not os.path.isfile(path):
+        raise ValueError(f"--init-from: no such file: {path}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:
+        try:
+            sd = load_policy(path)[0].state_dict()
+        except Exception:
+            raise ValueError(f"--init-from: {path} is neither a checkpoint nor a policy written by flowcritic.py")
+        part = lambda prefix: {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+        src = {"actor_mean": part("actor_mean."), "obs_norm": part("obs_norm."), "critic": None,
+               "cobs_norm": None, "critic_kind": None}
+    else:
+        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"--init-from: {path} is not a {CHECKPOINT_FORMAT} checkpoint written by flowcritic.py")
+        src = {"actor_mean": {k[5:]: v for k, v in ckpt["actor"].items() if k.startswith("mean.")},
+               "obs_norm": ckpt["obs_norm"], "critic": ckpt["critic"], "cobs_norm": ckpt["cobs_norm"],
+               "critic_kind": ckpt["args"]["critic"]}
+    if "0.weight" not in src["actor_mean"] or "mean" not in src["obs_norm"]:
+        raise ValueError(f"--init-from: {path} holds no actor")
+    return src
+
+
+def init_actor(src, actor, obs_norm):
+    """Copy the source actor mean and normaliser; extra observation columns (more history frames: the same
+    quantities, older) get zero input weights and the source's statistics, so the policy is unchanged."""
+    widths = lambda sd: [sd["0.weight"].shape[1]] + [v.shape[0] for k, v in sd.items() if k.endswith("bias")]
+    sd = dict(src["actor_mean"])
+    got, want = widths(sd), widths(actor.mean.state_dict())
+    if got[1:] != want[1:] or want[0] % got[0]:
+        raise ValueError(f"--init-from: the source actor is {got} wide (observation, hidden..., action), this run's "
+                         f"{want}: the widths must match, the observation be 1 or more copies of the source's")
+    w = sd["0.weight"]
+    sd["0.weight"] = torch.cat([w, w.new_zeros(w.shape[0], want[0] - got[0])], 1)
+    actor.mean.load_state_dict(sd)
+    obs_norm.load_state_dict({n: v.repeat(want[0] // got[0]) if v.dim() else v for n, v in src["obs_norm"].items()})
+
+
 def holds_run(folder):
     return os.path.isdir(folder) and any(
         f in RUN_FILES or f.startswith("events.out.tfevents") for f in os.listdir(folder))
@@ -555,7 +604,7 @@ def check_args(args):
         need(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("threads", "eval_every"):
         need(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    for name in ("learning_rate", "clip_coef", "max_grad_norm", "vclip_delta", "huber_kappa"):
+    for name in ("learning_rate", "clip_coef", "max_grad_norm", "vclip_delta", "huber_kappa", "init_std"):
         v = getattr(args, name)
         need(math.isfinite(v) and v > 0, f"--{name.replace('_', '-')} must be a finite number > 0, got {v}")
     for name in ("ent_coef", "cov_alpha"):
@@ -579,6 +628,11 @@ def check_args(args):
     except Exception:
         raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
     envs.check_make(args.env, args.num_envs, seed=args.seed, **kw)
+    if args.init_from is not None and args.resume is None:  # a resumed run was initialised at its start
+        env = envs.make(args.env, 1, seed=args.seed, **kw)
+        obs_dim, act_dim = env.obs_dim, env.act_dim
+        env.close()
+        init_actor(load_init(args.init_from), Actor(obs_dim, act_dim, args.actor_hidden), Normalizer(obs_dim))
     if args.track:
         try:
             import wandb  # noqa: F401
@@ -693,10 +747,21 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
     if args.critic == "flow" and args.bf16 == "auto":
         bf16, bf16_speedup = (True, None) if device.type == "cuda" else bf16_is_faster(args.critic_hidden, cobs_dim)
 
-    actor = Actor(obs_dim, act_dim, args.actor_hidden).to(device)
+    actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_std).to(device)
     critic = make_critic(cobs_dim, args).to(device)
     critic.bf16 = bf16
     obs_norm, cobs_norm = Normalizer(obs_dim).to(device), Normalizer(cobs_dim).to(device)
+    init_note = ""
+    if args.init_from is not None and ckpt is None:
+        src = load_init(args.init_from)
+        init_actor(src, actor, obs_norm)
+        same = src["critic_kind"] == args.critic and {k: v.shape for k, v in src["critic"].items()} == {
+            k: v.shape for k, v in critic.state_dict().items()} if src["critic"] is not None else False
+        if same:
+            critic.load_state_dict(src["critic"])
+            cobs_norm.load_state_dict(src["cobs_norm"])
+        init_note = f"\ninitialised from {args.init_from}: actor and observation normaliser" + (
+            ", critic" if same else "; the critic starts fresh (the source has none of this kind and shape)")
     # fused Adam: one kernel for all parameters, ~20 % of the update time at the cpu preset's small networks
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
@@ -731,7 +796,8 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
             f" (bf16 {bf16_speedup:.2f}x fp32 here)" if bf16_speedup else "")
         print(f"{args.env}, critic {args.critic}, preset {args.preset}, seed {args.seed}, {device}{sampling}: "
               f"{num_iterations - iteration} iterations of {N}x{T} to step {num_iterations * batch_size}\n"
-              f"run folder: {run_dir}   stop with Ctrl-C, resume with: python flowcritic.py --resume {ckpt_path}", flush=True)
+              f"run folder: {run_dir}   stop with Ctrl-C, resume with: python flowcritic.py --resume {ckpt_path}"
+              + init_note, flush=True)
 
     obs_buf = torch.zeros(T, N, obs_dim, device=device)
     cobs_buf = torch.zeros(T, N, cobs_dim, device=device)

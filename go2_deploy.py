@@ -261,9 +261,12 @@ def check_metadata(meta):
         if term["dim"] != OBS_TERM_DIMS[term["name"]] or np.shape(term["scale"]) != (term["dim"],):
             raise ValueError(f"observation term {term['name']!r} has the wrong size")
         np.asarray(term["scale"], dtype=np.float64)
-    obs_dim = sum(term["dim"] for term in meta["obs_terms"])
+    history = meta.get("obs_history", 1)
+    if not isinstance(history, int) or history < 1:
+        raise ValueError(f"obs_history must be an integer >= 1, got {history!r}")
+    obs_dim = history * sum(term["dim"] for term in meta["obs_terms"])
     if obs_dim != meta["obs_dim"]:
-        raise ValueError(f"obs_dim {meta['obs_dim']} != {obs_dim}, the sum of its obs_terms")
+        raise ValueError(f"obs_dim {meta['obs_dim']} != {obs_dim}, obs_history x the sum of its obs_terms")
 
 
 class Go2:
@@ -589,6 +592,7 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
     robot.stand(model, data, default_q)
     q_target = q_target_prev = default_q.copy()
     last_action = np.zeros(len(GO2_JOINTS))
+    past = None  # the policy's previous observation frames, newest first (metadata obs_history - 1 of them)
     fall, fall_tick, steps_climbed = None, None, 0
     log_tick, log_vel = [], []
     inference_ms, tick_ms, overruns = [], [], 0
@@ -619,7 +623,10 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
                         fall, fall_tick = f"base height {height:.3f} m < {MIN_BASE_HEIGHT} m", tick
                     if fall is None:
                         steps_climbed = max(steps_climbed, step)
-                        obs = observation(meta, gyro, quat, command, q, qdot, last_action)
+                        frame = observation(meta, gyro, quat, command, q, qdot, last_action)
+                        past = [frame] * (meta.get("obs_history", 1) - 1) if past is None else past
+                        obs = np.concatenate([frame, *past])
+                        past = [frame, *past[:-1]] if past else past
                         t0 = time.perf_counter()
                         with torch.inference_mode():
                             action = policy(torch.from_numpy(obs).unsqueeze(0))[0].numpy()

@@ -389,6 +389,34 @@ def _tiny_args(tmp_path, **kw):
     return replace(args, **kw)
 
 
+def test_init_from_starts_as_the_source_policy(tmp_path):
+    """--init-from: a checkpoint gives actor, critic and normalisers; an exported policy the actor mean and
+    normaliser; extra (history) observation columns start with zero weight, so the policy is the source's."""
+    fc.train(_tiny_args(tmp_path / "src", total_timesteps=256), quiet=True)
+    ckpt, x = torch.load(tmp_path / "src" / "checkpoint.pt", weights_only=True), torch.randn(5, 11) * 3
+    src_actor, src_norm = fc.Actor(11, 3, (16, 16)), fc.Normalizer(11)
+    src_actor.load_state_dict(ckpt["actor"])
+    src_norm.load_state_dict(ckpt["obs_norm"])
+    assert not torch.allclose(src_norm.mean, torch.zeros(11))  # the check below is not vacuous
+    for path in (tmp_path / "src" / "checkpoint.pt", tmp_path / "src" / "policy.pt"):
+        src = fc.load_init(str(path))
+        assert src["critic_kind"] == ("flow" if path.name == "checkpoint.pt" else None)
+        for k in (1, 3):
+            actor, norm = fc.Actor(11 * k, 3, (16, 16), init_std=0.3), fc.Normalizer(11 * k)
+            fc.init_actor(src, actor, norm)
+            older = torch.randn(5, 11 * (k - 1)) * 3  # other values in the older frames change nothing
+            with torch.no_grad():
+                torch.testing.assert_close(actor.mean(norm(torch.cat([x, older], 1))), src_actor.mean(src_norm(x)))
+            torch.testing.assert_close(actor.logstd.exp(), torch.full((3,), 0.3))
+    with pytest.raises(ValueError, match="widths must match"):
+        fc.init_actor(src, fc.Actor(11, 3, (32, 16)), fc.Normalizer(11))
+    with pytest.raises(ValueError, match="copies"):
+        fc.init_actor(src, fc.Actor(12, 3, (16, 16)), fc.Normalizer(12))
+    s = fc.train(_tiny_args(tmp_path / "ft", init_from=str(tmp_path / "src" / "checkpoint.pt"), total_timesteps=128),
+                 quiet=True)  # the whole path; the new run starts at step 0
+    assert s["global_step"] == 128
+
+
 def test_divergence_stops_with_one_line_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     calls, real = [], fc.weighted_ppo_loss
 
@@ -1026,6 +1054,28 @@ def test_go2_randomisation_changes_the_simulated_model_within_its_ranges():
     assert np.abs(pushed.qvel[:, :2] - v).max() > 0.1
 
 
+def test_go2_history_frames_are_the_observations_the_policy_saw():
+    import envs
+    env = envs.make("Go2", num_envs=6, seed=0, history=3, max_episode_steps=4)  # noise on, resets at step 4
+    obs = env.reset().numpy()
+    assert obs.shape == (6, 135) and env.export_metadata()["obs_history"] == 3
+    np.testing.assert_array_equal(obs[:, 45:90], obs[:, :45])  # a new episode repeats its first frame
+    np.testing.assert_array_equal(obs[:, 90:], obs[:, :45])
+    frames = [obs[:, :45]]  # what the policy saw this episode
+    for t in range(1, 7):
+        obs, _, _, truncated, info = env.step(torch.zeros(6, 12))
+        obs, final = obs.numpy(), info["final_obs"].numpy()
+        np.testing.assert_array_equal(final[:, 45:], np.concatenate([frames[-1], frames[max(len(frames) - 2, 0)]], 1))
+        if t == 4:
+            assert truncated.all()
+            np.testing.assert_array_equal(obs[:, 45:], np.tile(obs[:, :45], 2))  # the new episode starts afresh
+            frames = [obs[:, :45]]
+        else:
+            np.testing.assert_array_equal(obs, final)
+            frames.append(obs[:, :45])
+    env.close()
+
+
 def test_go2_stairs_builds_and_steps():
     with open(_gos.path.join(_GO2_DIR, "scene_stairs.xml")) as f:
         assert f.read() == _genvs.go2_stairs_xml()
@@ -1122,19 +1172,19 @@ def _go2_export_metadata():
             ("joint_pos", 12, [1.0] * 12), ("joint_vel", 12, [0.05] * 12), ("last_action", 12, [1.0] * 12)]]})
 
 
-def _go2_metadata(obs_dim=45):
+def _go2_metadata(obs_dim=45, history=1):
     return {"format": "flowcritic-policy/1", "env": "Go2", "critic": "flow", "obs_dim": obs_dim, "act_dim": 12,
             "action_low": [-100.0] * 12, "action_high": [100.0] * 12, "global_step": 0,
-            **_dj.loads(_go2_export_metadata())}
+            **_dj.loads(_go2_export_metadata()), "obs_history": history}
 
 
-def _untrained_policy(path, net_obs_dim=45, meta_obs_dim=45, out_gain=1.0):
+def _untrained_policy(path, net_obs_dim=45, meta_obs_dim=45, out_gain=1.0, history=1):
     """An exported policy as flowcritic.py writes it; out_gain scales the last layer (1: near-zero actions)."""
     torch.manual_seed(0)
     actor = _dfc.Actor(net_obs_dim, 12, (64, 64))
     with torch.no_grad():
         actor.mean[-1].weight.mul_(out_gain)
-    _dfc.export_policy(str(path), actor, _dfc.Normalizer(net_obs_dim), _go2_metadata(meta_obs_dim))
+    _dfc.export_policy(str(path), actor, _dfc.Normalizer(net_obs_dim), _go2_metadata(meta_obs_dim, history))
     return str(path)
 
 
@@ -1182,11 +1232,14 @@ def test_deploy_observation_equals_training_env_observation(name):
         np.testing.assert_allclose(obs_deploy, obs_env, atol=1e-5)
 
 
-def test_deploy_loop_at_training_rate_reproduces_env_rollout(tmp_path):
+@pytest.mark.parametrize("history", [1, 3])
+def test_deploy_loop_at_training_rate_reproduces_env_rollout(tmp_path, history):
     """Same policy, start state and command: go2_deploy at the training physics rate (its own sensors,
-    observation and PD) follows the training env's rollout (PD inside MuJoCo's actuators)."""
-    env = _go2_env_without_noise(randomize=False)
-    policy_path = _untrained_policy(tmp_path / "policy.pt", out_gain=10.0)  # actions of ~0.1-1: it moves
+    observation, frame history and PD) follows the training env's rollout (PD inside MuJoCo's actuators)."""
+    import envs
+    env = envs.make("Go2", num_envs=1, seed=0, noise=False, randomize=False, history=history)
+    dim = 45 * history  # actions of ~0.1-1 below: it moves
+    policy_path = _untrained_policy(tmp_path / "policy.pt", dim, dim, out_gain=10.0, history=history)
     meta = _go2_metadata()
     ticks, cmd = 100, (0.5, 0.0, 0.0)
     result = go2_deploy.run(go2_deploy.Args(policy=policy_path, xml=env.xml, cmd=cmd, duration=ticks * 0.02,
@@ -1482,6 +1535,9 @@ BAD_CLI = [
     ("flowcritic.py", ["--track"]),  # wandb is not installed
     ("flowcritic.py", ["--resume", "{inputs}/garbage.pt"]),
     ("flowcritic.py", ["--resume", "{inputs}/ant.pt"]),  # a policy, not a checkpoint
+    ("flowcritic.py", ["--init-from", "{inputs}/garbage.pt"]),
+    ("flowcritic.py", ["--env", "Hopper", "--init-from", "{inputs}/ant.pt"]),  # another task's actor
+    ("flowcritic.py", ["--init-std", "0"]),
 ]
 
 
