@@ -908,10 +908,6 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                     v_loss = critic.loss(b_cobs[mb], b_tgt[mb])
                     if args.critic == "flow":
                         vclipfracs.append(critic.vclip_frac)
-                    critic_opt.zero_grad(set_to_none=True)
-                    v_loss.backward()
-                    nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
-                    critic_opt.step()
 
                     dist = actor.dist(b_obs[mb])
                     newlogp = dist.log_prob(b_act[mb]).sum(-1)
@@ -921,9 +917,13 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
                     pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
                     entropy = dist.entropy().sum(-1).mean()
+                    # Critic and actor share no parameters: one backward pass gives each its own gradient.
+                    critic_opt.zero_grad(set_to_none=True)
                     actor_opt.zero_grad(set_to_none=True)
-                    (pg_loss - args.ent_coef * entropy).backward()
+                    (v_loss + pg_loss - args.ent_coef * entropy).backward()
+                    nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
                     nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+                    critic_opt.step()
                     actor_opt.step()
                     with torch.no_grad():
                         approx_kl = ((logratio.exp() - 1) - logratio).mean()
