@@ -237,7 +237,7 @@ def _option(where, key, value, default):
         kind = "a string"
     elif isinstance(default, dict):
         if isinstance(value, dict) and set(value) <= set(default) and all(map(_number, value.values())):
-            return {k: float(v) for k, v in value.items()}
+            return {**default, **{k: float(v) for k, v in value.items()}}  # the given keys replace the default's
         kind = f"a dict of numbers with keys from {', '.join(default)}"
     else:  # a tuple or 1-D array of numbers
         if isinstance(value, (tuple, list, np.ndarray)) and len(value) == len(default) and all(map(_number, value)):

@@ -989,6 +989,9 @@ def test_go2_rewards_finite_and_termination():
         assert torch.isfinite(obs).all() and torch.isfinite(r).all() and (r >= 0).all()
         assert all(np.isfinite(v) for v in info["reward_terms"].values())
     assert set(env.reward_scales) < set(info["reward_terms"])
+    # an option dict replaces the scales it names and keeps the others
+    tuned = _go2_make("Go2", 2, reward_scales={"tracking_lin_vel": 2.0})
+    assert tuned.reward_scales == {**env.reward_scales, "tracking_lin_vel": 2.0}
     upside_down = np.tile(env.model.key("home").qpos, (8, 1))
     upside_down[:, 3:7] = [0, 1, 0, 0]
     env.set_state(upside_down, np.zeros((8, 18)))
