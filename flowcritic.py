@@ -533,8 +533,8 @@ def load_checkpoint(path):
 
 
 def load_init(path):
-    """--init-from: {"actor_mean", "obs_norm"} state dicts, plus "critic", "cobs_norm" and "critic_kind" from
-    a checkpoint (None from an exported policy)."""
+    """--init-from: {"actor_mean", "obs_norm"} state dicts, plus "critic", "cobs_norm", "critic_kind" and
+    "reward_stats" from a checkpoint (None from an exported policy)."""
     if not os.path.isfile(path):
         raise ValueError(f"--init-from: no such file: {path}")
     try:
@@ -548,13 +548,14 @@ def load_init(path):
             raise ValueError(f"--init-from: {path} is neither a checkpoint nor a policy written by flowcritic.py")
         part = lambda prefix: {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
         src = {"actor_mean": part("actor_mean."), "obs_norm": part("obs_norm."), "critic": None,
-               "cobs_norm": None, "critic_kind": None}
+               "cobs_norm": None, "critic_kind": None, "reward_stats": None}
     else:
         if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"--init-from: {path} is not a {CHECKPOINT_FORMAT} checkpoint written by flowcritic.py")
         src = {"actor_mean": {k[5:]: v for k, v in ckpt["actor"].items() if k.startswith("mean.")},
                "obs_norm": ckpt["obs_norm"], "critic": ckpt["critic"], "cobs_norm": ckpt["cobs_norm"],
-               "critic_kind": ckpt["args"]["critic"]}
+               "critic_kind": ckpt["args"]["critic"],
+               "reward_stats": {k: v for k, v in ckpt["reward_scaler"].items() if k != "ret"}}
     if "0.weight" not in src["actor_mean"] or "mean" not in src["obs_norm"]:
         raise ValueError(f"--init-from: {path} holds no actor")
     return src
@@ -751,21 +752,22 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
     critic = make_critic(cobs_dim, args).to(device)
     critic.bf16 = bf16
     obs_norm, cobs_norm = Normalizer(obs_dim).to(device), Normalizer(cobs_dim).to(device)
+    scaler = RewardScaler(N, args.gamma, device)
     init_note = ""
     if args.init_from is not None and ckpt is None:
         src = load_init(args.init_from)
         init_actor(src, actor, obs_norm)
         same = src["critic_kind"] == args.critic and {k: v.shape for k, v in src["critic"].items()} == {
             k: v.shape for k, v in critic.state_dict().items()} if src["critic"] is not None else False
-        if same:
+        if same:  # with the reward scale its values are in (a fresh scale is biased low for ~1/(1-gamma) steps)
             critic.load_state_dict(src["critic"])
             cobs_norm.load_state_dict(src["cobs_norm"])
+            scaler.stats.load_state_dict(src["reward_stats"])
         init_note = f"\ninitialised from {args.init_from}: actor and observation normaliser" + (
-            ", critic" if same else "; the critic starts fresh (the source has none of this kind and shape)")
+            ", critic, reward scale" if same else "; the critic starts fresh (the source has none of this kind and shape)")
     # fused Adam: one kernel for all parameters, ~20 % of the update time at the cpu preset's small networks
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
-    scaler = RewardScaler(N, args.gamma, device)
     global_step, iteration, history, eval_history, wall_before = 0, 0, [], [], 0.0
     if ckpt is not None:
         actor.load_state_dict(ckpt["actor"])

@@ -415,6 +415,9 @@ def test_init_from_starts_as_the_source_policy(tmp_path):
     s = fc.train(_tiny_args(tmp_path / "ft", init_from=str(tmp_path / "src" / "checkpoint.pt"), total_timesteps=128),
                  quiet=True)  # the whole path; the new run starts at step 0
     assert s["global_step"] == 128
+    ft = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=True)
+    # the critic came with the reward scale its values are in: the new run's statistics continue the source's
+    assert ft["reward_scaler"]["count"] == ckpt["reward_scaler"]["count"] + 128
 
 
 def test_divergence_stops_with_one_line_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
