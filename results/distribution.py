@@ -92,6 +92,9 @@ def main():
     with torch.inference_mode():
         z = fc.sample_returns(critic.field, cnrm(cobs), torch.randn(a.states, a.samples)).double().numpy()
         z10 = fc.sample_returns(critic.field, cnrm(cobs), torch.randn(a.states, args.n_samples)).numpy()
+        # the value estimate the update sees, V_trunc of n samples (Eq. 22), drawn 20 times per state
+        v_draws = torch.stack([fc.truncated_mean(fc.sample_returns(critic.field, cnrm(cobs), torch.randn(
+            a.states, args.n_samples)), args.trunc_m) for _ in range(20)], 1).double().numpy()
 
     qs = np.linspace(0.01, 0.99, 99)
     mc_std, z_std = mc_ret.std(1), z.std(1)
@@ -111,6 +114,10 @@ def main():
         "w1_median": float(np.median(w1)), "w1_over_mc_std_median": float(np.median(w1 / mc_std)),
         "coverage_of_critic_10_90_interval": float(cover80),
         "cov_mc_median": float(np.median(cov_mc)), "cov_critic_n10_median": float(np.median(cov_z10)),
+        # noise of the n-sample value estimate (std over 20 draws, median over states) vs how much the
+        # value differs between the states (std over states of the 1000-sample mean)
+        "v_trunc_noise_median": float(np.median(v_draws.std(1))), "v_spread_over_states": float(z.mean(1).std()),
+        "v_trunc_bias_median": float(np.median(v_draws.mean(1) - z.mean(1))),
     }
     print(json.dumps(res))
 
