@@ -646,6 +646,27 @@ def test_grid_driver_resumes_interrupted_runs_and_skips_finished_ones(tmp_path):
     assert (tmp_path / "out" / "curves.png").exists()
 
 
+def test_grid_driver_stopped_by_a_signal_keeps_its_runs_and_starts_nothing(tmp_path):
+    import signal
+    import time
+
+    cmd = [_sys.executable, _os.path.join(ROOT, "results", "grid.py"), "--out", str(tmp_path / "out"), "--runs-dir",
+           str(tmp_path / "runs"), "--readme", "", "--only", "main", "--tasks", "Hopper", "--seeds", "2",
+           "--steps", "100000", "--jobs", "2", "--extra", " ".join(TINY[2:])]
+    (tmp_path / "out").mkdir()
+    p = _sp.Popen(cmd, stdout=_sp.PIPE, stderr=_sp.STDOUT, text=True, cwd=ROOT)
+    logs = [tmp_path / "runs" / "cpu" / f"Hopper_{c}_s1" / "stdout.log" for c in ("flow", "mse")]
+    deadline = time.time() + 120
+    while not all(l.exists() and "iter " in l.read_text() for l in logs) and time.time() < deadline:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGTERM)
+    out = p.communicate(timeout=120)[0]
+    assert p.returncode == 128 + signal.SIGTERM, out
+    assert out.count("start ") == 2 and out.count("stopped ") == 2 and "FAILED" not in out, out
+    assert all((l.parent / "checkpoint.pt").exists() for l in logs)  # each run resumes where it stopped
+    assert not (tmp_path / "out" / "runs.csv").exists()
+
+
 def test_results_table_from_a_synthetic_csv():
     _sys.path.insert(0, _os.path.join(ROOT, "results"))
     import grid

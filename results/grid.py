@@ -13,6 +13,7 @@ import csv
 import fcntl
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -119,9 +120,16 @@ def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
     todo = [j for j in jobs if j not in done]
     todo.sort(key=lambda j: not os.path.isfile(os.path.join(run_dir_of(j, runs_dir), "checkpoint.pt")))  # resume first
     print(f"{len(jobs) - len(todo)} of {len(jobs)} runs done; {len(todo)} to run, {n_jobs} at a time", flush=True)
-    running = {}
-    while todo or running:
-        while todo and len(running) < n_jobs:
+    running, stop = {}, []
+
+    def on_signal(signum, frame):  # stop: the runs write their checkpoints, nothing new starts
+        stop.append(signum)
+        for p, *_ in running.values():
+            p.send_signal(signal.SIGTERM)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
+    while (todo and not stop) or running:
+        while todo and not stop and len(running) < n_jobs:
             job = todo.pop(0)
             run_dir = run_dir_of(job, runs_dir)
             if os.path.isfile(os.path.join(run_dir, "summary.json")) and not os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
@@ -141,8 +149,14 @@ def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
                 row = record(job, run_dir, out)
                 print(f"done  {' '.join(map(str, job))}: eval {row['eval_return']} train {row['train_return']} "
                       f"in {time.time() - t0:.0f}s", flush=True)
+            elif p.returncode in (128 + signal.SIGINT, 128 + signal.SIGTERM):  # stopped with a checkpoint
+                print(f"stopped {' '.join(map(str, job))}: it resumes from its checkpoint", flush=True)
+                stop.append(p.returncode - 128)  # someone wants the cores: start nothing new
             else:
                 print(f"FAILED {' '.join(map(str, job))} (exit {p.returncode}), see {run_dir}/stdout.log", flush=True)
+    if stop:
+        print("grid stopped; run the same command again to go on", flush=True)
+        sys.exit(128 + stop[0])
 
 
 # ----------------------------------------------------------------------------- report
