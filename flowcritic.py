@@ -111,7 +111,7 @@ class Args:
     eval_episodes: int = 10
     """episodes per evaluation, one per evaluation env, run in parallel"""
     init_from: Optional[str] = None
-    """start a new run from a trained actor: a checkpoint.pt (its actor, critic and normalisers) or an exported
+    """start a new run from a trained actor: a checkpoint.pt (its actor, critic, normalisers, reward scale) or an exported
     policy.pt (actor mean and observation normaliser); optimisers and step count start fresh. Where this run's
     policy observation holds more history frames than the source's, the new frames' weights start at zero"""
     init_std: float = 1.0
@@ -757,8 +757,9 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
     if args.init_from is not None and ckpt is None:
         src = load_init(args.init_from)
         init_actor(src, actor, obs_norm)
-        same = src["critic_kind"] == args.critic and {k: v.shape for k, v in src["critic"].items()} == {
-            k: v.shape for k, v in critic.state_dict().items()} if src["critic"] is not None else False
+        shapes = lambda sd: {k: v.shape for k, v in sd.items()}
+        same = src["critic"] is not None and src["critic_kind"] == args.critic and \
+            shapes(src["critic"]) == shapes(critic.state_dict())
         if same:  # with the reward scale its values are in (a fresh scale is biased low for ~1/(1-gamma) steps)
             critic.load_state_dict(src["critic"])
             cobs_norm.load_state_dict(src["cobs_norm"])
