@@ -468,13 +468,18 @@ class MujocoVecEnv:
         truncated = (self.ep_length >= self.max_episode_steps) | unstable
         done = np.flatnonzero(terminated | truncated)
         info = {"episode_return": self._t(self.ep_return[done]), "episode_length": self._t(self.ep_length[done]),
-                "unstable": int(unstable.sum()), "reward_terms": {k: float(np.mean(v)) for k, v in terms.items()}}
+                "unstable": int(unstable.sum()), "reward_terms": {k: float(np.mean(v)) for k, v in terms.items()},
+                "metrics": self.metrics()}
         info["final_obs"] = self._t(obs)
         info["final_critic_obs"] = info["final_obs"] if critic_obs is obs else self._t(critic_obs)
         if len(done):
             self._reset_rows(done)
             obs, critic_obs = self._observe()
         return self._t(obs), self._t(reward), self._t(terminated, torch.bool), self._t(truncated, torch.bool), info
+
+    def metrics(self):
+        """Task statistics worth a curve (e.g. a curriculum's level), batch means, logged as env/<name>."""
+        return {}
 
     def close(self):
         if "batch" in vars(self) and not self.batch.closed:
@@ -1021,6 +1026,7 @@ class Go2(MujocoVecEnv):
         "feet_air_time": 1.0, "collision": -1.0, "dof_pos_limits": -10.0, "stand_still": -0.1,
         "base_height": -20.0,  # legged_gym's term (its Go2 scale is 0): without it PPO settles in a 0.14 m crouch
     }
+    tracking_sigma = 0.25  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
     command_range = np.array([1.0, 0.6, 1.0])  # |vx|, |vy| m/s, |yaw rate| rad/s
     command_resample_steps = 250  # every 5 s
     zero_command_prob = 0.1  # whole command zero: learn to stand
@@ -1033,6 +1039,13 @@ class Go2(MujocoVecEnv):
     history = 1
 
     positive_options = MujocoVecEnv.positive_options + ("command_resample_steps", "push_interval_steps", "history")
+
+    @classmethod
+    def check_args(cls, num_envs, seed=0, device="cpu", **options):
+        options = super().check_args(num_envs, seed, device, **options)
+        if not options.get("tracking_sigma", cls.tracking_sigma) > 0:
+            raise ValueError(f"{cls.__name__}: tracking_sigma must be > 0, got {options['tracking_sigma']}")
+        return options
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
         opts = self.check_args(num_envs, seed, device, **options)  # before the buffers below are sized
@@ -1189,8 +1202,8 @@ class Go2(MujocoVecEnv):
     def reward_terms(self, before, action):
         cmd, v, w, q = self.commands, self.base_lin_vel, self.base_ang_vel, self.joint_pos
         raw = {
-            "tracking_lin_vel": reward_tracking_lin_vel(cmd, v),
-            "tracking_ang_vel": reward_tracking_ang_vel(cmd, w),
+            "tracking_lin_vel": reward_tracking_lin_vel(cmd, v, self.tracking_sigma),
+            "tracking_ang_vel": reward_tracking_ang_vel(cmd, w, self.tracking_sigma),
             "lin_vel_z": reward_lin_vel_z(v),
             "ang_vel_xy": reward_ang_vel_xy(w),
             "orientation": reward_orientation(self.projected_gravity),
@@ -1389,6 +1402,9 @@ class Go2Stairs(Go2):
 
     def privileged(self):
         return super().privileged() + [self.height_samples()]
+
+    def metrics(self):
+        return {"terrain_level": float(self.level.mean()), "stairs_rise": float(STAIRS_RISE[self.level].mean())}
 
     def _reset_rows(self, rows):
         ended = rows[self.ep_length[rows] > 0]

@@ -849,7 +849,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                 for opt in (actor_opt, critic_opt):
                     opt.param_groups[0]["lr"] = args.learning_rate * (1 - (iteration - 1) / (args.total_timesteps // batch_size))
             t_collect = time.time()
-            ep_returns, ep_lengths, unstable, reward_terms = [], [], 0, {}
+            ep_returns, ep_lengths, unstable, reward_terms, metrics = [], [], 0, {}, {}
             # -- 1. collect N_e x T transitions with the current policy (Algorithm 1, line 3)
             final_cobs, trunc_idx = [], []
             with torch.inference_mode():
@@ -875,6 +875,8 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                         ep_lengths += info["episode_length"].tolist()
                     for k, v in info.get("reward_terms", {}).items():  # per-step batch means, for logging
                         reward_terms[k] = reward_terms.get(k, 0.0) + v / T
+                    for k, v in info.get("metrics", {}).items():
+                        metrics[k] = metrics.get(k, 0.0) + v / T
                     global_step += N
             t_learn = time.time()
 
@@ -969,6 +971,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                 "charts/unstable_resets": unstable,
                 "charts/episodic_length": float(np.mean(ep_lengths)) if ep_lengths else float("nan"),
                 **{f"rewards/{k}": v for k, v in reward_terms.items()},
+                **{f"env/{k}": v for k, v in metrics.items()},
             }
             if args.critic == "flow":
                 scalars["losses/flow_loss"] = v_loss.item()
@@ -983,7 +986,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                 print(f"iter {iteration}/{num_iterations} step {global_step} return {ret_s}{ev} SPS {sps} "
                       f"(collect {t_learn - t_collect:.2f}s learn {now - t_learn - t_eval:.2f}s) "
                       f"v_loss {scalars['losses/value_loss']:.4f} cov {scalars['charts/cov_mean']:.3f} "
-                      f"ETA {eta / 60:.1f} min", flush=True)
+                      + "".join(f"{k} {v:.3g} " for k, v in metrics.items()) + f"ETA {eta / 60:.1f} min", flush=True)
             if iteration % args.checkpoint_every == 0 or iteration == num_iterations or stop:
                 save()
     except Diverged as e:

@@ -800,6 +800,7 @@ BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
     ("Go2", 2, {"push_interval_steps": 2.5}, "push_interval_steps must be an integer"),
     ("Go2", 2, {"command_range": [1.0, 0.5]}, "command_range must be 3 numbers"),
     ("Go2", 2, {"reward_scales": {"speed": 1.0}}, "reward_scales must be a dict of numbers with keys from"),
+    ("Go2", 2, {"tracking_sigma": 0}, "tracking_sigma must be > 0, got 0.0"),
     ("Go2Stairs", 2, {"init_max_level": 10}, r"init_max_level must be in \[0, 9\]"),
     ("Hopper", 2, {"healthy_z_range": [0.7]}, "healthy_z_range must be 2 numbers"),
     ("Hopper", 2, {"step": 1}, "unknown option step"),  # a method is not an option
@@ -1016,6 +1017,16 @@ def test_go2_rewards_finite_and_termination():
     # an option dict replaces the scales it names and keeps the others
     tuned = _go2_make("Go2", 2, reward_scales={"tracking_lin_vel": 2.0})
     assert tuned.reward_scales == {**env.reward_scales, "tracking_lin_vel": 2.0}
+    # tracking_sigma sets the width of both tracking kernels: exp(-|cmd - v|^2 / sigma) * scale * dt
+    sharp = _go2_make("Go2", 2, tracking_sigma=0.1)
+    sharp.reset()
+    sharp.step(torch.zeros(2, 12))
+    sharp.commands[:] = [[0.5, 0.2, 0.3], [-0.4, 0.0, -1.0]]
+    terms = sharp.reward_terms(sharp.pre_step(), np.zeros((2, 12)))
+    err_v = np.sum((sharp.commands[:, :2] - sharp.base_lin_vel[:, :2]) ** 2, 1)
+    err_w = (sharp.commands[:, 2] - sharp.base_ang_vel[:, 2]) ** 2
+    np.testing.assert_allclose(terms["tracking_lin_vel"], np.exp(-err_v / 0.1) * 1.0 * 0.02)
+    np.testing.assert_allclose(terms["tracking_ang_vel"], np.exp(-err_w / 0.1) * 0.5 * 0.02)
     upside_down = np.tile(env.model.key("home").qpos, (8, 1))
     upside_down[:, 3:7] = [0, 1, 0, 0]
     env.set_state(upside_down, np.zeros((8, 18)))
@@ -1126,6 +1137,8 @@ def test_go2_stairs_builds_and_steps():
     env.ep_length[:] = 500
     env._reset_rows(np.arange(4))
     assert np.all((env.level == level + 1) | (level == _genvs.STAIRS_LEVELS - 1))
+    assert env.metrics() == {"terrain_level": env.level.mean(), "stairs_rise": _genvs.STAIRS_RISE[env.level].mean()}
+    assert env.step(torch.zeros(4, 12))[-1]["metrics"]["terrain_level"] == env.level.mean()
 
 
 def test_go2_clutter_builds_steps_and_its_heights_are_the_obstacles():
