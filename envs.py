@@ -1029,6 +1029,10 @@ class Go2(MujocoVecEnv):
     tracking_sigma = 0.25  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
     command_range = np.array([1.0, 0.6, 1.0])  # |vx|, |vy| m/s, |yaw rate| rad/s
     command_resample_steps = 250  # every 5 s
+    # legged_gym commands.heading_command: draw a heading in [-pi, pi] instead of a yaw rate; the yaw-rate
+    # command then steers to it (0.5 x heading error, clipped to the range), so episodes walk straight lines,
+    # which a terrain curriculum that counts distance needs. The policy sees a yaw-rate command either way.
+    heading_command = False
     zero_command_prob = 0.1  # whole command zero: learn to stand
     spawn_height = 0.36  # legged_gym: 0.42, from where 40% of robots land kneeling at kp 20 (0.36: 26%)
     max_roll, max_pitch = 0.8, 1.0
@@ -1054,6 +1058,7 @@ class Go2(MujocoVecEnv):
         self.past = np.zeros((n, opts.get("history", self.history) - 1, GO2_FRAME_DIM))  # newest first
         self.fresh = np.ones(n, dtype=bool)  # episode just started: no frames before the current one
         self.commands, self.origin = np.zeros((n, 3)), np.zeros((n, 3))
+        self.heading, self.steering = np.zeros(n), np.zeros(n, dtype=bool)
         self.last_action, self.tau = np.zeros((n, 12)), np.zeros((n, 12))
         self.air_time, self.last_contact = np.zeros((n, 4)), np.zeros((n, 4), dtype=bool)
         self.first_contact = np.zeros((n, 4), dtype=bool)
@@ -1186,17 +1191,30 @@ class Go2(MujocoVecEnv):
         t = self.ep_length + 1
         resample = np.flatnonzero(t % self.command_resample_steps == 0)
         if len(resample):
-            self.commands[resample] = self._sample_commands(len(resample))
+            self._resample_commands(resample)
+        if self.heading_command:
+            self._steer(self.steering)
         if self.randomize:
             push = np.flatnonzero(t % self.push_interval_steps == 0)
             vxy = self.rng.uniform(-self.push_velocity, self.push_velocity, (len(push), 2))
             self.qvel[push, 0:2] = vxy
 
-    def _sample_commands(self, n):
+    def _resample_commands(self, rows):
+        n = len(rows)
         cmd = self.rng.uniform(-1, 1, (n, 3)) * self.command_range
         cmd[np.linalg.norm(cmd[:, :2], axis=1) < 0.2, :2] = 0.0  # legged_gym: tiny xy commands are zero
         cmd[self.rng.random(n) < self.zero_command_prob] = 0.0
-        return cmd
+        self.commands[rows] = cmd
+        if self.heading_command:  # a zero command stays zero: stand
+            self.heading[rows] = self.rng.uniform(-np.pi, np.pi, n)
+            self.steering[rows] = cmd.any(1)
+            self._steer(rows[self.steering[rows]])
+
+    def _steer(self, rows):
+        q = self.base_quat[rows]
+        yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
+        error = (self.heading[rows] - yaw + np.pi) % (2 * np.pi) - np.pi
+        self.commands[rows, 2] = np.clip(0.5 * error, -self.command_range[2], self.command_range[2])
 
     # ------------------------------------------------------------------ task
     def reward_terms(self, before, action):
@@ -1277,7 +1295,7 @@ class Go2(MujocoVecEnv):
         self.qpos[rows, 7:] = GO2_DEFAULT_Q * self.rng.uniform(0.5, 1.5, (n, 12))
         self.qvel[rows, :6] = self.rng.uniform(-0.5, 0.5, (n, 6))
         self.batch.forward(rows)
-        self.commands[rows] = self._sample_commands(n)
+        self._resample_commands(rows)
         self.last_action[rows], self.target[rows] = 0.0, GO2_DEFAULT_Q
         self.air_time[rows], self.last_contact[rows] = 0.0, False
         self.fresh[rows] = True
@@ -1359,6 +1377,7 @@ class Go2Stairs(Go2):
     sees a 7 x 5 grid of terrain heights around the robot (x -0.4..0.8 m, y -0.3..0.3 m, yaw-aligned)."""
 
     xml = os.path.join(GO2_ASSETS, "scene_stairs.xml")
+    heading_command = True  # as legged_gym on rough terrain: a yaw-rate command walks circles inside the pit
     init_max_level = 3
     height_map_res = 0.02
 

@@ -1114,6 +1114,30 @@ def test_go2_history_frames_are_the_observations_the_policy_saw():
     env.close()
 
 
+def test_go2_heading_command_steers_to_the_drawn_heading():
+    env = _go2_make("Go2", 64, heading_command=True, zero_command_prob=0.3, command_resample_steps=3)
+    env.reset()
+    for _ in range(5):  # across a resample
+        env.step(torch.randn(64, 12) * 0.3)
+        R = np.zeros((64, 9))
+        for i, q in enumerate(env.base_quat):
+            _gmj.mju_quat2Mat(R[i], q)
+        yaw = np.arctan2(R[:, 3], R[:, 0])  # heading of the body x axis in the world
+        error = np.angle(np.exp(1j * (env.heading - yaw)))
+        s = env.steering
+        assert 0 < s.sum() < 64
+        np.testing.assert_allclose(env.commands[s, 2], np.clip(0.5 * error[s], -1, 1), atol=1e-9)
+        assert np.all(env.commands[~s] == 0)  # a zero command is not steered: stand
+        np.testing.assert_allclose(env.observation()[:, 6:9], env.commands * [2.0, 2.0, 0.25])
+    # Off (the default), the drawn yaw rate holds until the next resample.
+    off = _go2_make("Go2", 8)
+    off.reset()
+    drawn = off.commands.copy()
+    for _ in range(5):
+        off.step(torch.randn(8, 12) * 0.3)
+    np.testing.assert_array_equal(off.commands, drawn)
+
+
 def test_go2_stairs_builds_and_steps():
     with open(_gos.path.join(_GO2_DIR, "scene_stairs.xml")) as f:
         assert f.read() == _genvs.go2_stairs_xml()
