@@ -932,10 +932,10 @@ GO2_OBS_NOISE_VEC = np.concatenate([GO2_OBS_NOISE[k] * np.array(s) for k, s in G
 # MuJoCo go2.xml, UROS unitree_ros, PG mujoco_playground Go1 randomize.py. MuJoCo's batch keeps per-env copies
 # of model *and* option fields (mjb_expand "opt.cone"), so even the contact solver settings vary per env.
 GO2_RANDOMIZATION = {  # name: (low, high)
-    "joint_damping": (0.0, 3.0),  # N*m*s/rad, leg joints: RLG-62 0.001, UROS 0.01, MEN 2; issue 11: ~2-3 on the robot
+    "joint_damping": (0.0, 3.0),  # N*m*s/rad, leg joints: RLG-62 0.001, UROS 0.01, MEN 2; ~2-3 on the real joints
     "joint_friction": (0.0, 0.4),  # N*m frictionloss: RLG 0, RLG-62 0.1, MEN and UROS 0.2, PG Go1 0.3 (hip, thigh)
     "armature": (0.005, 0.02),  # kg*m^2: PG Go1 0.005, MEN and RLG-62 0.01 (below 0.005 the 200 Hz PD is unstable)
-    "kp_factor": (0.8, 1.2),  # x kp 20 (RLG): +-20 %, issue 11
+    "kp_factor": (0.8, 1.2),  # x kp 20 (RLG): +-20 %
     "kd_factor": (0.8, 1.2),  # x kd 0.5 (RLG): +-20 %
     "motor_strength": (0.9, 1.1),  # x torque: legged_gym-style motor strength
     "friction": (0.4, 1.25),  # foot/ground sliding friction: PG Go1 floor 0.4-1.0, RLG 0.5-1.25
@@ -1444,7 +1444,7 @@ class Go2Stairs(Go2):
 
 
 # Cluttered floor, the paper's first scenario ("wooden sticks, balls"): (kind, count, radius m, half-length m).
-# Sticks lie flat, balls sit on the floor; both at most 4 cm high (issue 11). Sizes are spread evenly over
+# Sticks lie flat, balls sit on the floor; both at most 4 cm high. Sizes are spread evenly over
 # the ranges; positions and stick directions are drawn again at every episode start.
 GO2_CLUTTER = [
     ("stick", 14, (0.010, 0.020), (0.10, 0.30)),  # 2-4 cm thick, 0.2-0.6 m long

@@ -1000,7 +1000,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
         if eval_env is not None:
             eval_env.close()
 
-    wall = wall_before + time.time() - start_time  # over every session of the run
+    wall = wall_before + time.time() - start_time  # over every start and resume of the run
     summary = {"env": args.env, "critic": args.critic, "seed": args.seed, "preset": args.preset,
                "global_step": global_step, "eval_return": mean_last_tenth(eval_history, global_step),
                "episodic_return": None, "sps": int(global_step / wall), "wall_s": round(wall, 1), "bf16": bf16 if args.critic == "flow" else None,
