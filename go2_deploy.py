@@ -116,7 +116,8 @@ class Args:
     trials: int = 1
     """runs with seeds --seed .. --seed + trials - 1, summarised in one table"""
     variant: str | None = None
-    """run on this held-out model variant (VARIANTS in go2_deploy.py) of --xml"""
+    """run on this held-out model variant (VARIANTS in go2_deploy.py) of --xml, or on edits given as a JSON
+    object with VARIANTS' keys, e.g. '{"damping": 2.0, "foot": {"condim": 6}}'"""
     variants: bool = False
     """run on every held-out model variant and print one table"""
 
@@ -164,8 +165,8 @@ def check_args(args):
         raise DeployError(f"--rise must be a step height in (0, 0.3] m, got {args.rise}")
     if args.seed < 0 or args.trials < 1:
         raise DeployError(f"--seed must be >= 0 and --trials >= 1, got {args.seed} and {args.trials}")
-    if args.variant is not None and args.variant not in VARIANTS:
-        raise DeployError(f"--variant {args.variant!r} is not one of {', '.join(VARIANTS)}")
+    if args.variant is not None:
+        variant_edits(args.variant)
     if args.variants and args.variant is not None:
         raise DeployError("--variants runs every variant; leave out --variant")
     if (args.variants or args.trials > 1) and (args.viewer or args.record):
@@ -189,6 +190,40 @@ def check_args(args):
             import imageio_ffmpeg  # noqa: F401  (imageio's mp4 writer)
         except ImportError:
             raise DeployError("--record needs imageio-ffmpeg for mp4 (pip install imageio-ffmpeg)") from None
+
+
+VARIANT_NUMBERS = {"damping": 1, "frictionloss": 1, "armature": 1, "impratio": 1, "friction": 1, "added_mass": 1,
+                   "com": 3, "strength": 1, "kp": 1, "kd": 1, "latency": 1}
+VARIANT_GEOM = ("condim", "friction", "priority", "solimp", "solref", "margin")  # keys of "foot" and "body"
+
+
+def variant_edits(name):
+    """A VARIANTS entry by name, or edits written as a JSON object with the same keys (checked here)."""
+    if name in VARIANTS:
+        return VARIANTS[name]
+    try:
+        edits = json.loads(name)
+    except json.JSONDecodeError:
+        edits = None
+    if not isinstance(edits, dict):
+        raise DeployError(f"--variant {name!r} is neither one of {', '.join(VARIANTS)} nor a JSON object of edits")
+    number = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    for key, value in edits.items():
+        if key in VARIANT_NUMBERS:
+            n = VARIANT_NUMBERS[key]
+            ok = number(value) if n == 1 else isinstance(value, list) and len(value) == n and all(map(number, value))
+            what = "a number" if n == 1 else f"{n} numbers"
+        elif key == "cone":
+            ok, what = value in ("elliptic", "pyramidal"), '"elliptic" or "pyramidal"'
+        elif key in ("foot", "body"):
+            ok = isinstance(value, dict) and set(value) <= set(VARIANT_GEOM) and all(
+                number(v) or isinstance(v, list) and v and all(map(number, v)) for v in value.values())
+            what = f"an object of numbers or lists with keys from {', '.join(VARIANT_GEOM)}"
+        else:
+            raise DeployError(f"--variant: unknown edit {key!r}; known: {', '.join([*VARIANT_NUMBERS, 'cone', 'foot', 'body'])}")
+        if not ok:
+            raise DeployError(f"--variant: {key} must be {what}, got {json.dumps(value)}")
+    return edits
 
 
 def json_safe(x):
@@ -547,7 +582,7 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
     say = (lambda *a: None) if quiet else print
     model, step_under = build_scene(args, seed)
     robot = Go2(model, meta["torque_limits"])
-    variant = VARIANTS[variant_name] if variant_name else {}
+    variant = variant_edits(variant_name) if variant_name else {}
     apply_variant(model, robot, variant)
     data = mujoco.MjData(model)
 
@@ -729,7 +764,7 @@ def run(args):
     runs = [(name or "as_loaded", seed, simulate(args, policy, meta, name, seed, quiet=True))
             for name in names for seed in seeds]
     print(f"policy  {args.policy}  (step {meta.get('global_step')}); model {args.xml}")
-    print_runs_table(runs, args)
+    print_runs_table([(name if name in VARIANTS else "custom", seed, r) for name, seed, r in runs], args)
     results = [{"variant": name, "seed": seed, **r} for name, seed, r in runs]
     print(json.dumps(results, allow_nan=False))
     return results

@@ -1419,6 +1419,11 @@ def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
     assert [r["variant"] for r in results] == list(go2_deploy.VARIANTS) and all(r["sim_s"] > 0 for r in results)
     table = capsys.readouterr().out
     assert all(name in table for name in go2_deploy.VARIANTS) and "falls" in table
+    # A variant written as JSON edits runs exactly as the same named entry does.
+    as_json = go2_deploy.run(_deploy_args(tmp_path, variant=_gjson.dumps(go2_deploy.VARIANTS["menagerie"]), duration=0.3))
+    named = go2_deploy.run(_deploy_args(tmp_path, variant="menagerie", duration=0.3))
+    strip = lambda r: {k: v for k, v in r.items() if not k.startswith("inference")}
+    assert strip(as_json) == strip(named) and as_json["segments"]
 
 
 def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
@@ -1568,6 +1573,9 @@ BAD_CLI = [
     ("go2_deploy.py", ["--seed", "-1"]),
     ("go2_deploy.py", ["--variant", "no_such_robot"]),
     ("go2_deploy.py", ["--variants", "--variant", "menagerie"]),
+    ("go2_deploy.py", ["--variant", '{"dampng": 2.0}']),  # JSON edits: unknown key
+    ("go2_deploy.py", ["--variant", '{"com": [0.01, 0.02]}']),
+    ("go2_deploy.py", ["--variant", '{"foot": {"condim": "6"}}']),
     ("go2_deploy.py", ["--variants", "--record", "{tmp}/v.mp4"]),  # one run to film, not a table
     ("toy.py", ["--seeds", "0"]),
     ("toy.py", ["--hidden"]),
