@@ -1034,6 +1034,9 @@ class Go2(MujocoVecEnv):
     # which a terrain curriculum that counts distance needs. The policy sees a yaw-rate command either way.
     heading_command = False
     zero_command_prob = 0.1  # whole command zero: learn to stand
+    # mujoco_playground Go1/Go2 joystick command_config.b: the chance that each of vx, vy, yaw rate keeps its draw
+    # (else 0), so pure forward, sideways and turning commands, as a joystick gives them, are frequent.
+    command_nonzero_prob = (1.0, 1.0, 1.0)
     spawn_height = 0.36  # legged_gym: 0.42, from where 40% of robots land kneeling at kp 20 (0.36: 26%)
     max_roll, max_pitch = 0.8, 1.0
     push_interval_steps, push_velocity = 750, 1.0
@@ -1049,6 +1052,9 @@ class Go2(MujocoVecEnv):
         options = super().check_args(num_envs, seed, device, **options)
         if not options.get("tracking_sigma", cls.tracking_sigma) > 0:
             raise ValueError(f"{cls.__name__}: tracking_sigma must be > 0, got {options['tracking_sigma']}")
+        if not all(0 <= p <= 1 for p in options.get("command_nonzero_prob", cls.command_nonzero_prob)):
+            raise ValueError(f"{cls.__name__}: command_nonzero_prob must be 3 probabilities in [0, 1], "
+                             f"got {list(options['command_nonzero_prob'])}")
         return options
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
@@ -1202,6 +1208,8 @@ class Go2(MujocoVecEnv):
     def _resample_commands(self, rows):
         n = len(rows)
         cmd = self.rng.uniform(-1, 1, (n, 3)) * self.command_range
+        if min(self.command_nonzero_prob) < 1:
+            cmd *= self.rng.random((n, 3)) < self.command_nonzero_prob
         cmd[np.linalg.norm(cmd[:, :2], axis=1) < 0.2, :2] = 0.0  # legged_gym: tiny xy commands are zero
         cmd[self.rng.random(n) < self.zero_command_prob] = 0.0
         self.commands[rows] = cmd

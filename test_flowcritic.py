@@ -801,6 +801,7 @@ BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
     ("Go2", 2, {"command_range": [1.0, 0.5]}, "command_range must be 3 numbers"),
     ("Go2", 2, {"reward_scales": {"speed": 1.0}}, "reward_scales must be a dict of numbers with keys from"),
     ("Go2", 2, {"tracking_sigma": 0}, "tracking_sigma must be > 0, got 0.0"),
+    ("Go2", 2, {"command_nonzero_prob": [1.0, 0.5, 1.5]}, r"command_nonzero_prob must be 3 probabilities in \[0, 1\]"),
     ("Go2Stairs", 2, {"init_max_level": 10}, r"init_max_level must be in \[0, 9\]"),
     ("Hopper", 2, {"healthy_z_range": [0.7]}, "healthy_z_range must be 2 numbers"),
     ("Hopper", 2, {"step": 1}, "unknown option step"),  # a method is not an option
@@ -1112,6 +1113,24 @@ def test_go2_history_frames_are_the_observations_the_policy_saw():
             np.testing.assert_array_equal(obs, final)
             frames.append(obs[:, :45])
     env.close()
+
+
+def test_go2_command_nonzero_prob_zeroes_each_axis_at_its_rate():
+    env = _go2_make("Go2", 4000, command_nonzero_prob=(0.9, 0.25, 0.5), zero_command_prob=0.0,
+                    command_range=(1.0, 1.0, 1.0))
+    env.reset()
+    c = env.commands
+    zero = c == 0
+    # Each axis keeps its draw at its own rate; where the other xy axis is >= 0.2 legged_gym's zeroing of
+    # tiny xy commands cannot act, so there the rates are exact.
+    assert abs(zero[:, 2].mean() - 0.5) < 0.03
+    assert abs(zero[np.abs(c[:, 1]) >= 0.2, 0].mean() - 0.1) < 0.03
+    assert abs(zero[np.abs(c[:, 0]) >= 0.2, 1].mean() - 0.75) < 0.03
+    assert (zero[:, 0] & ~zero[:, 1] & zero[:, 2]).mean() > 0.005  # pure sideways commands occur (~1 %)
+    # the default keeps every draw: no axis is zero unless the whole command or its xy part is
+    full = _go2_make("Go2", 4000, zero_command_prob=0.0)
+    full.reset()
+    assert (full.commands[:, 2] == 0).mean() == 0
 
 
 def test_go2_heading_command_steers_to_the_drawn_heading():
