@@ -991,6 +991,13 @@ def reward_feet_air_time(air_time, first_contact, cmd, target=0.5):
     return np.sum((air_time - target) * first_contact, 1) * moving
 
 
+def reward_feet_height(swing_peak, first_contact, cmd, target):
+    # mujoco_playground Go1 feet_height: (swing peak / max_foot_height - 1)^2 at each touchdown; here the peak
+    # is the height above the terrain under the foot, and only while moving, as feet_air_time.
+    moving = np.linalg.norm(cmd[:, :2], axis=1) > 0.1
+    return np.sum((swing_peak / target - 1) ** 2 * first_contact, 1) * moving
+
+
 def reward_collision(leg_contacts):
     return np.sum(leg_contacts, 1)
 
@@ -1023,10 +1030,11 @@ class Go2(MujocoVecEnv):
     reward_scales = {  # legged_gym convention: each term is scale * term * dt, the sum clipped at 0
         "tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5, "lin_vel_z": -2.0, "ang_vel_xy": -0.05,
         "orientation": -5.0, "torques": -2e-4, "dof_acc": -2.5e-7, "action_rate": -0.01,
-        "feet_air_time": 1.0, "collision": -1.0, "dof_pos_limits": -10.0, "stand_still": -0.1,
+        "feet_air_time": 1.0, "feet_height": 0.0, "collision": -1.0, "dof_pos_limits": -10.0, "stand_still": -0.1,
         "base_height": -20.0,  # legged_gym's term (its Go2 scale is 0): without it PPO settles in a 0.14 m crouch
     }
     tracking_sigma = 0.25  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
+    foot_height_target = 0.1  # m, feet_height's swing peak (mujoco_playground Go1 max_foot_height: 0.1 flat)
     command_range = np.array([1.0, 0.6, 1.0])  # |vx|, |vy| m/s, |yaw rate| rad/s
     command_resample_steps = 250  # every 5 s
     # legged_gym commands.heading_command: draw a heading in [-pi, pi] instead of a yaw rate; the yaw-rate
@@ -1050,8 +1058,9 @@ class Go2(MujocoVecEnv):
     @classmethod
     def check_args(cls, num_envs, seed=0, device="cpu", **options):
         options = super().check_args(num_envs, seed, device, **options)
-        if not options.get("tracking_sigma", cls.tracking_sigma) > 0:
-            raise ValueError(f"{cls.__name__}: tracking_sigma must be > 0, got {options['tracking_sigma']}")
+        for k in ("tracking_sigma", "foot_height_target"):
+            if not options.get(k, getattr(cls, k)) > 0:
+                raise ValueError(f"{cls.__name__}: {k} must be > 0, got {options[k]}")
         if not all(0 <= p <= 1 for p in options.get("command_nonzero_prob", cls.command_nonzero_prob)):
             raise ValueError(f"{cls.__name__}: command_nonzero_prob must be 3 probabilities in [0, 1], "
                              f"got {list(options['command_nonzero_prob'])}")
@@ -1068,6 +1077,7 @@ class Go2(MujocoVecEnv):
         self.last_action, self.tau = np.zeros((n, 12)), np.zeros((n, 12))
         self.air_time, self.last_contact = np.zeros((n, 4)), np.zeros((n, 4), dtype=bool)
         self.first_contact = np.zeros((n, 4), dtype=bool)
+        self.swing_peak = np.zeros((n, 4))  # highest foot height above the terrain since its last contact
         self.params = {k: np.zeros(n) for k in GO2_RANDOMIZATION}  # this episode's draw, per env
         super().__init__(num_envs, seed=seed, device=device, **options)
 
@@ -1080,6 +1090,7 @@ class Go2(MujocoVecEnv):
         self.soft_low, self.soft_high = mid - 0.9 * half, mid + 0.9 * half
         self.target = np.tile(GO2_DEFAULT_Q, (n, 1))  # the joint target in force (latency delays a new one)
         self.base_id = m.body("base").id
+        self.foot_radius = m.geom_size[m.geom("FL_foot").id, 0]
         nominal = {"joint_damping": m.dof_damping[6], "joint_friction": m.dof_frictionloss[6],
                    "armature": m.dof_armature[6], "friction": m.geom_friction[:, 0].max(),
                    "kp_factor": 1.0, "kd_factor": 1.0, "motor_strength": 1.0,
@@ -1128,6 +1139,11 @@ class Go2(MujocoVecEnv):
     @property
     def foot_contacts(self):
         return self.contacts(["FL_foot", "FR_foot", "RL_foot", "RR_foot"])
+
+    @property
+    def foot_height(self):  # [N, 4]: the lowest point of each foot sphere above the terrain under it
+        pos = np.stack([self.sensor(f"{f}_foot_pos") for f in ("FL", "FR", "RL", "RR")], 1)
+        return pos[..., 2] - self.foot_radius - self.terrain_height(pos[..., :2])
 
     # ------------------------------------------------------------------ observations
     def obs_terms(self):
@@ -1193,6 +1209,8 @@ class Go2(MujocoVecEnv):
         self.air_time += self.dt
         self.air_time_at_touchdown = self.air_time.copy()
         self.air_time *= ~filt
+        self.swing_peak_at_touchdown = np.maximum(self.swing_peak, self.foot_height)
+        self.swing_peak = self.swing_peak_at_touchdown * ~contact
 
         t = self.ep_length + 1
         resample = np.flatnonzero(t % self.command_resample_steps == 0)
@@ -1237,6 +1255,8 @@ class Go2(MujocoVecEnv):
             "dof_acc": reward_dof_acc(self.joint_vel, before["qd"], self.dt),
             "action_rate": reward_action_rate(action, before["action"]),
             "feet_air_time": reward_feet_air_time(self.air_time_at_touchdown, self.first_contact, cmd),
+            "feet_height": reward_feet_height(self.swing_peak_at_touchdown, self.first_contact, cmd,
+                                              self.foot_height_target),
             "collision": reward_collision(self.contacts([f"{l}_{p}" for p in ("thigh", "calf")
                                                          for l in ("FL", "FR", "RL", "RR")])),
             "dof_pos_limits": reward_dof_pos_limits(q, self.soft_low, self.soft_high),
@@ -1305,7 +1325,7 @@ class Go2(MujocoVecEnv):
         self.batch.forward(rows)
         self._resample_commands(rows)
         self.last_action[rows], self.target[rows] = 0.0, GO2_DEFAULT_Q
-        self.air_time[rows], self.last_contact[rows] = 0.0, False
+        self.air_time[rows], self.last_contact[rows], self.swing_peak[rows] = 0.0, False, 0.0
         self.fresh[rows] = True
         self.ep_return[rows] = 0.0
         self.ep_length[rows] = 0

@@ -801,6 +801,7 @@ BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
     ("Go2", 2, {"command_range": [1.0, 0.5]}, "command_range must be 3 numbers"),
     ("Go2", 2, {"reward_scales": {"speed": 1.0}}, "reward_scales must be a dict of numbers with keys from"),
     ("Go2", 2, {"tracking_sigma": 0}, "tracking_sigma must be > 0, got 0.0"),
+    ("Go2", 2, {"foot_height_target": -0.1}, "foot_height_target must be > 0, got -0.1"),
     ("Go2", 2, {"command_nonzero_prob": [1.0, 0.5, 1.5]}, r"command_nonzero_prob must be 3 probabilities in \[0, 1\]"),
     ("Go2Stairs", 2, {"init_max_level": 10}, r"init_max_level must be in \[0, 9\]"),
     ("Hopper", 2, {"healthy_z_range": [0.7]}, "healthy_z_range must be 2 numbers"),
@@ -1113,6 +1114,27 @@ def test_go2_history_frames_are_the_observations_the_policy_saw():
             np.testing.assert_array_equal(obs, final)
             frames.append(obs[:, :45])
     env.close()
+
+
+def test_go2_feet_height_rewards_the_swing_peak_at_touchdown():
+    env = _go2_make("Go2", 8, randomize=True, reward_scales={"feet_height": -1.0}, foot_height_target=0.08)
+    env.reset()
+    peak = np.zeros((8, 4))
+    touchdowns, highest = 0, 0.0
+    for _ in range(60):
+        env.step(torch.randn(8, 12) * 0.5)
+        h, contact = env.foot_height, env.foot_contacts
+        at_touchdown = np.maximum(peak, h)
+        np.testing.assert_allclose(env.swing_peak_at_touchdown, at_touchdown)
+        peak = at_touchdown * ~contact
+        peak[env.ep_length == 0] = 0.0  # a new episode
+        assert np.all(h[contact] < 0.01)  # a foot in contact is on the ground (its sphere's lowest point)
+        touchdowns, highest = touchdowns + env.first_contact.sum(), max(highest, at_touchdown.max())
+    assert touchdowns > 0 and highest > 0.01
+    first = np.array([[True, False, False, True]])
+    raw = _genvs.reward_feet_height(np.array([[0.04, 0.2, 0.0, 0.08]]), first, np.array([[0.5, 0, 0]]), 0.08)
+    np.testing.assert_allclose(raw, [(0.04 / 0.08 - 1) ** 2 + 0.0])
+    assert _genvs.reward_feet_height(np.ones((1, 4)), first, np.zeros((1, 3)), 0.08)[0] == 0  # standing
 
 
 def test_go2_command_nonzero_prob_zeroes_each_axis_at_its_rate():

@@ -173,6 +173,11 @@
     <contact name="FR_calf_contact" geom1="FR_calf" data="found" reduce="mindist"/>
     <contact name="RL_calf_contact" geom1="RL_calf" data="found" reduce="mindist"/>
     <contact name="RR_calf_contact" geom1="RR_calf" data="found" reduce="mindist"/>
+    <!-- foot centres in the world frame, for the swing-height reward -->
+    <framepos name="FL_foot_pos" objtype="geom" objname="FL_foot"/>
+    <framepos name="FR_foot_pos" objtype="geom" objname="FR_foot"/>
+    <framepos name="RL_foot_pos" objtype="geom" objname="RL_foot"/>
+    <framepos name="RR_foot_pos" objtype="geom" objname="RR_foot"/>
   </sensor>
 
   <keyframe>
