@@ -1040,6 +1040,7 @@ class Go2(MujocoVecEnv):
     # legged_gym commands.heading_command: draw a heading in [-pi, pi] instead of a yaw rate; the yaw-rate
     # command then steers to it (0.5 x heading error, clipped to the range), so episodes walk straight lines,
     # which a terrain curriculum that counts distance needs. The policy sees a yaw-rate command either way.
+    # Every command with a nonzero part is steered (command_nonzero_prob's yaw entry then has no effect).
     heading_command = False
     zero_command_prob = 0.1  # whole command zero: learn to stand
     # mujoco_playground Go1/Go2 joystick command_config.b: the chance that each of vx, vy, yaw rate keeps its draw
@@ -1059,8 +1060,8 @@ class Go2(MujocoVecEnv):
     def check_args(cls, num_envs, seed=0, device="cpu", **options):
         options = super().check_args(num_envs, seed, device, **options)
         for k in ("tracking_sigma", "foot_height_target"):
-            if not options.get(k, getattr(cls, k)) > 0:
-                raise ValueError(f"{cls.__name__}: {k} must be > 0, got {options[k]}")
+            if not 0 < options.get(k, getattr(cls, k)) < np.inf:
+                raise ValueError(f"{cls.__name__}: {k} must be a finite number > 0, got {options[k]}")
         if not all(0 <= p <= 1 for p in options.get("command_nonzero_prob", cls.command_nonzero_prob)):
             raise ValueError(f"{cls.__name__}: command_nonzero_prob must be 3 probabilities in [0, 1], "
                              f"got {list(options['command_nonzero_prob'])}")
@@ -1078,6 +1079,7 @@ class Go2(MujocoVecEnv):
         self.air_time, self.last_contact = np.zeros((n, 4)), np.zeros((n, 4), dtype=bool)
         self.first_contact = np.zeros((n, 4), dtype=bool)
         self.swing_peak = np.zeros((n, 4))  # highest foot height above the terrain since its last contact
+        self.swing_peak_at_touchdown = np.zeros((n, 4))
         self.params = {k: np.zeros(n) for k in GO2_RANDOMIZATION}  # this episode's draw, per env
         super().__init__(num_envs, seed=seed, device=device, **options)
 
@@ -1209,8 +1211,9 @@ class Go2(MujocoVecEnv):
         self.air_time += self.dt
         self.air_time_at_touchdown = self.air_time.copy()
         self.air_time *= ~filt
-        self.swing_peak_at_touchdown = np.maximum(self.swing_peak, self.foot_height)
-        self.swing_peak = self.swing_peak_at_touchdown * ~contact
+        if self.reward_scales["feet_height"]:  # terrain lookups under the feet cost time on clutter
+            self.swing_peak_at_touchdown = np.maximum(self.swing_peak, self.foot_height)
+            self.swing_peak = self.swing_peak_at_touchdown * ~contact
 
         t = self.ep_length + 1
         resample = np.flatnonzero(t % self.command_resample_steps == 0)

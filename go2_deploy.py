@@ -192,9 +192,14 @@ def check_args(args):
             raise DeployError("--record needs imageio-ffmpeg for mp4 (pip install imageio-ffmpeg)") from None
 
 
-VARIANT_NUMBERS = {"damping": 1, "frictionloss": 1, "armature": 1, "impratio": 1, "friction": 1, "added_mass": 1,
-                   "com": 3, "strength": 1, "kp": 1, "kd": 1, "latency": 1}
-VARIANT_GEOM = ("condim", "friction", "priority", "solimp", "solref", "margin")  # keys of "foot" and "body"
+# JSON edits (--variant '{...}'): key -> (numbers it takes, lowest, highest); "cone", "foot" and "body" apart.
+VARIANT_NUMBERS = {"damping": (1, 0, 100), "frictionloss": (1, 0, 100), "armature": (1, 0, 10),
+                   "impratio": (1, 1e-3, 1e4), "friction": (1, 0, 10), "added_mass": (1, -5, 20), "com": (3, -0.5, 0.5),
+                   "strength": (1, 0.05, 10), "kp": (1, 0.05, 10), "kd": (1, 0, 10), "latency": (1, 0, 1)}
+# per geom attribute: how many numbers (1: one number; k > 1: a list of 1..k), lowest, highest; condim and
+# priority are integers, condim one of MuJoCo's 1, 3, 4, 6
+VARIANT_GEOM = {"condim": (1, 1, 6), "priority": (1, -10, 10), "margin": (1, 0, 1), "friction": (3, 0, 10),
+                "solref": (2, -1e4, 1e4), "solimp": (5, 0, 1e3)}
 
 
 def variant_edits(name):
@@ -207,18 +212,35 @@ def variant_edits(name):
         edits = None
     if not isinstance(edits, dict):
         raise DeployError(f"--variant {name!r} is neither one of {', '.join(VARIANTS)} nor a JSON object of edits")
-    number = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+    def fits(value, n, lo, hi):
+        number = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and lo <= x <= hi
+        if n == 1:
+            return number(value)
+        return isinstance(value, list) and 1 <= len(value) <= n and all(map(number, value))
+
+    def span(n, lo, hi):
+        return f"a number in [{lo:g}, {hi:g}]" if n == 1 else f"a list of up to {n} numbers in [{lo:g}, {hi:g}]"
+
     for key, value in edits.items():
         if key in VARIANT_NUMBERS:
-            n = VARIANT_NUMBERS[key]
-            ok = number(value) if n == 1 else isinstance(value, list) and len(value) == n and all(map(number, value))
-            what = "a number" if n == 1 else f"{n} numbers"
+            n, lo, hi = VARIANT_NUMBERS[key]
+            ok, what = fits(value, n, lo, hi) and (n == 1 or len(value) == n), span(n, lo, hi).replace("up to ", "")
         elif key == "cone":
             ok, what = value in ("elliptic", "pyramidal"), '"elliptic" or "pyramidal"'
         elif key in ("foot", "body"):
-            ok = isinstance(value, dict) and set(value) <= set(VARIANT_GEOM) and all(
-                number(v) or isinstance(v, list) and v and all(map(number, v)) for v in value.values())
-            what = f"an object of numbers or lists with keys from {', '.join(VARIANT_GEOM)}"
+            if not isinstance(value, dict) or not set(value) <= set(VARIANT_GEOM):
+                raise DeployError(f"--variant: {key} must be an object with keys from {', '.join(VARIANT_GEOM)}, "
+                                  f"got {json.dumps(value)}")
+            for attr, v in value.items():
+                ok = fits(v, *VARIANT_GEOM[attr]) and (attr not in ("condim", "priority") or isinstance(v, int))
+                if attr == "condim":
+                    ok = ok and v in (1, 3, 4, 6)
+                if not ok:
+                    what = "one of 1, 3, 4, 6" if attr == "condim" else "an integer" if attr == "priority" \
+                        else span(*VARIANT_GEOM[attr])
+                    raise DeployError(f"--variant: {key}.{attr} must be {what}, got {json.dumps(v)}")
+            continue
         else:
             raise DeployError(f"--variant: unknown edit {key!r}; known: {', '.join([*VARIANT_NUMBERS, 'cone', 'foot', 'body'])}")
         if not ok:

@@ -389,6 +389,18 @@ def _tiny_args(tmp_path, **kw):
     return replace(args, **kw)
 
 
+def test_task_metrics_are_logged_and_printed(tmp_path, capsys):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    fc.train(_tiny_args(tmp_path, env="Go2Stairs", num_envs=2, num_steps=8, total_timesteps=32))
+    line = [s for s in capsys.readouterr().out.splitlines() if s.startswith("iter 2/2")][0]
+    assert " terrain_level " in line and " stairs_rise " in line
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    levels = [e.value for e in events.Scalars("env/terrain_level")]
+    assert len(levels) == 2 and all(0 <= v <= _genvs.STAIRS_LEVELS - 1 for v in levels)
+
+
 def test_init_from_starts_as_the_source_policy(tmp_path):
     """--init-from: a checkpoint gives actor, critic and normalisers; an exported policy the actor mean and
     normaliser; extra (history) observation columns start with zero weight, so the policy is the source's."""
@@ -800,8 +812,9 @@ BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
     ("Go2", 2, {"push_interval_steps": 2.5}, "push_interval_steps must be an integer"),
     ("Go2", 2, {"command_range": [1.0, 0.5]}, "command_range must be 3 numbers"),
     ("Go2", 2, {"reward_scales": {"speed": 1.0}}, "reward_scales must be a dict of numbers with keys from"),
-    ("Go2", 2, {"tracking_sigma": 0}, "tracking_sigma must be > 0, got 0.0"),
-    ("Go2", 2, {"foot_height_target": -0.1}, "foot_height_target must be > 0, got -0.1"),
+    ("Go2", 2, {"tracking_sigma": 0}, "tracking_sigma must be a finite number > 0, got 0.0"),
+    ("Go2", 2, {"tracking_sigma": float("inf")}, "tracking_sigma must be a finite number > 0, got inf"),
+    ("Go2", 2, {"foot_height_target": -0.1}, "foot_height_target must be a finite number > 0, got -0.1"),
     ("Go2", 2, {"command_nonzero_prob": [1.0, 0.5, 1.5]}, r"command_nonzero_prob must be 3 probabilities in \[0, 1\]"),
     ("Go2Stairs", 2, {"init_max_level": 10}, r"init_max_level must be in \[0, 9\]"),
     ("Hopper", 2, {"healthy_z_range": [0.7]}, "healthy_z_range must be 2 numbers"),
@@ -1122,13 +1135,19 @@ def test_go2_feet_height_rewards_the_swing_peak_at_touchdown():
     peak = np.zeros((8, 4))
     touchdowns, highest = 0, 0.0
     for _ in range(60):
+        before = env.pre_step()
         env.step(torch.randn(8, 12) * 0.5)
         h, contact = env.foot_height, env.foot_contacts
         at_touchdown = np.maximum(peak, h)
-        np.testing.assert_allclose(env.swing_peak_at_touchdown, at_touchdown)
+        kept = env.ep_length > 0  # a row that started a new episode in this step reads its new state
+        np.testing.assert_allclose(env.swing_peak_at_touchdown[kept], at_touchdown[kept])
         peak = at_touchdown * ~contact
-        peak[env.ep_length == 0] = 0.0  # a new episode
+        peak[~kept] = 0.0
         assert np.all(h[contact] < 0.01)  # a foot in contact is on the ground (its sphere's lowest point)
+        # the env's term is scale * (peak / target - 1)^2 over this step's touchdowns * dt
+        term = env.reward_terms(before, env.last_action)["feet_height"]
+        expect = -1.0 * _genvs.reward_feet_height(env.swing_peak_at_touchdown, env.first_contact, env.commands, 0.08)
+        np.testing.assert_allclose(term, expect * env.dt)
         touchdowns, highest = touchdowns + env.first_contact.sum(), max(highest, at_touchdown.max())
     assert touchdowns > 0 and highest > 0.01
     first = np.array([[True, False, False, True]])
@@ -1617,6 +1636,9 @@ BAD_CLI = [
     ("go2_deploy.py", ["--variant", '{"dampng": 2.0}']),  # JSON edits: unknown key
     ("go2_deploy.py", ["--variant", '{"com": [0.01, 0.02]}']),
     ("go2_deploy.py", ["--variant", '{"foot": {"condim": "6"}}']),
+    ("go2_deploy.py", ["--variant", '{"foot": {"condim": 5}}']),  # not a MuJoCo contact dimension
+    ("go2_deploy.py", ["--variant", '{"foot": {"solref": [0.02, 1, 3]}}']),  # solref has 2 numbers
+    ("go2_deploy.py", ["--variant", '{"added_mass": -100}']),  # more than the base weighs
     ("go2_deploy.py", ["--variants", "--record", "{tmp}/v.mp4"]),  # one run to film, not a table
     ("toy.py", ["--seeds", "0"]),
     ("toy.py", ["--hidden"]),
