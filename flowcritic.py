@@ -116,6 +116,9 @@ class Args:
     policy observation holds more history frames than the source's, the new frames' weights start at zero"""
     init_std: float = 1.0
     """initial exploration std of the actor (rsl_rl's init_noise_std), also with --init-from"""
+    critic_warmup: int = 0
+    """iterations at the start of a run in which only the critic learns (the actor stays as it is): a fresh critic
+    under a trained policy (--init-from a policy.pt, or a critic of another shape) first learns that policy's values"""
     resume: Optional[str] = None
     """checkpoint to continue from, in its own folder; run-time flags (--total-timesteps, --threads, --run-dir, ...) may change"""
     run_dir: Optional[str] = None
@@ -603,7 +606,7 @@ def check_args(args):
     for name in ("num_envs", "num_steps", "update_epochs", "num_minibatches", "ode_steps", "n_critics",
                  "n_quantiles", "checkpoint_every", "eval_episodes", "total_timesteps"):
         need(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("threads", "eval_every"):
+    for name in ("threads", "eval_every", "critic_warmup"):
         need(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     for name in ("learning_rate", "clip_coef", "max_grad_norm", "vclip_delta", "huber_kappa", "init_std"):
         v = getattr(args, name)
@@ -766,6 +769,8 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
             scaler.stats.load_state_dict(src["reward_stats"])
         init_note = f"\ninitialised from {args.init_from}: actor and observation normaliser" + (
             ", critic, reward scale" if same else "; the critic starts fresh (the source has none of this kind and shape)")
+    if args.critic_warmup:
+        init_note += f"\ncritic warm-up: the actor stays fixed for the first {args.critic_warmup} iterations"
     # fused Adam: one kernel for all parameters, ~20 % of the update time at the cpu preset's small networks
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
@@ -929,7 +934,8 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                     nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
                     nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
                     critic_opt.step()
-                    actor_opt.step()
+                    if iteration > args.critic_warmup:
+                        actor_opt.step()
                     with torch.no_grad():
                         approx_kl = ((logratio.exp() - 1) - logratio).mean()
                         clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean())

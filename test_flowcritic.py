@@ -389,6 +389,19 @@ def _tiny_args(tmp_path, **kw):
     return replace(args, **kw)
 
 
+def test_critic_warmup_keeps_the_actor_while_the_critic_learns(tmp_path):
+    runs = {"w1": dict(critic_warmup=1, total_timesteps=128), "w2": dict(critic_warmup=2, total_timesteps=256),
+            "w0": dict(critic_warmup=0, total_timesteps=256)}
+    ck = {}
+    for name, kw in runs.items():
+        fc.train(_tiny_args(tmp_path / name, **kw), quiet=True)
+        ck[name] = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
+    same = lambda a, b, part: all(torch.equal(a[part][k], b[part][k]) for k in a[part])
+    assert same(ck["w1"], ck["w2"], "actor")  # frozen through both iterations: still the initial actor
+    assert not same(ck["w2"], ck["w0"], "actor")  # without warm-up the same run moves it
+    assert not same(ck["w1"], ck["w2"], "critic")  # the critic learned in the second iteration
+
+
 def test_task_metrics_are_logged_and_printed(tmp_path, capsys):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -1660,6 +1673,7 @@ BAD_CLI = [
     ("flowcritic.py", ["--vclip-delta", "0"]),
     ("flowcritic.py", ["--cov-alpha", "-1"]),
     ("flowcritic.py", ["--threads", "-1"]),
+    ("flowcritic.py", ["--critic-warmup", "-1"]),
     ("flowcritic.py", ["--preset", "gpu"]),
     ("flowcritic.py", ["--bf16", "maybe"]),
     ("flowcritic.py", ["--unknown-flag", "1"]),
