@@ -944,7 +944,12 @@ GO2_RANDOMIZATION = {  # name: (low, high)
     "latency": (0.0, 1.0),  # control periods before a new joint target acts (in physics substeps)
     "log10_impratio": (0.0, 2.0),  # impratio 1 (MuJoCo default, RLG-62) .. 100 (MEN); ours 10
     "elliptic_cone": (0.0, 1.0),  # > 0.5: elliptic (MEN), else pyramidal (MuJoCo default, RLG-62, MEN-MJX)
+    "contact_softness": (0.0, 1.0),  # contact solimp, GO2_SOLIMP's 0 (MuJoCo default: ours, RLG-62) .. 1 (MEN feet)
 }
+# solimp (dmin, dmax, width) at contact_softness 0 and 1: MuJoCo's default, and Menagerie go2.xml's foot class
+# (priority 1 there, so its foot contacts take the foot's solimp). It is written into every geom, so every
+# contact, whatever the pair, has the drawn value. Standing, MEN's feet sink 9 mm into the floor (ours: none).
+GO2_SOLIMP = np.array([[0.9, 0.95, 0.001], [0.015, 1.0, 0.022]])
 
 
 def quat_rotate_inverse(q, v):
@@ -1096,12 +1101,13 @@ class Go2(MujocoVecEnv):
         nominal = {"joint_damping": m.dof_damping[6], "joint_friction": m.dof_frictionloss[6],
                    "armature": m.dof_armature[6], "friction": m.geom_friction[:, 0].max(),
                    "kp_factor": 1.0, "kd_factor": 1.0, "motor_strength": 1.0,
-                   "log10_impratio": np.log10(m.opt.impratio), "elliptic_cone": float(m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC)}
+                   "log10_impratio": np.log10(m.opt.impratio), "elliptic_cone": float(m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC),
+                   "contact_softness": 0.0}
         for k, v in self.params.items():  # the model's own values until randomize draws new ones
             v[:] = nominal.get(k, 0.0)
         if self.randomize:  # per-env copies of the model and option fields that _randomize_model draws
-            for k in ("dof_damping", "dof_frictionloss", "dof_armature", "geom_friction", "body_mass", "body_ipos",
-                      "opt.impratio", "opt.cone"):
+            for k in ("dof_damping", "dof_frictionloss", "dof_armature", "geom_friction", "geom_solimp", "body_mass",
+                      "body_ipos", "opt.impratio", "opt.cone"):
                 setattr(self, k.replace(".", "_"), self.batch.expand(k))  # views: close() drops them
 
     # ------------------------------------------------------------------ state views
@@ -1306,6 +1312,8 @@ class Go2(MujocoVecEnv):
         self.dof_frictionloss[rows, 6:] = p["joint_friction"][:, None]
         self.dof_armature[rows, 6:] = p["armature"][:, None]
         self.geom_friction[rows, :, 0] = p["friction"][:, None]  # every geom: a contact takes the larger
+        s = p["contact_softness"][:, None]
+        self.geom_solimp[rows, :, :3] = ((1 - s) * GO2_SOLIMP[0] + s * GO2_SOLIMP[1])[:, None]
         self.body_mass[rows, b] = m.body_mass[b] + p["added_mass"]
         self.body_ipos[rows, b] = m.body_ipos[b] + np.stack([p["com_x"], p["com_y"], p["com_z"]], 1)
         self.opt_impratio[rows] = 10.0 ** p["log10_impratio"]

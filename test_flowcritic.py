@@ -1072,6 +1072,8 @@ def _go2_model_with(params, xml=_gos.path.join(_GO2_DIR, "scene.xml")):
     m.body_ipos[base] += [params["com_x"], params["com_y"], params["com_z"]]
     m.opt.impratio = 10 ** params["log10_impratio"]
     m.opt.cone = _gmj.mjtCone.mjCONE_ELLIPTIC if params["elliptic_cone"] > 0.5 else _gmj.mjtCone.mjCONE_PYRAMIDAL
+    s = params["contact_softness"]  # from the default solimp (0.9, 0.95, 0.001) to Menagerie's feet' (0.015, 1, 0.022)
+    m.geom_solimp[:, :3] = [0.9 - 0.885 * s, 0.95 + 0.05 * s, 0.001 + 0.021 * s]
     _gmj.mj_setConst(m, _gmj.MjData(m))
     return m
 
@@ -1108,7 +1110,8 @@ def test_go2_randomisation_changes_the_simulated_model_within_its_ranges():
     np.testing.assert_array_equal(plain.observation(), plain.observation())
     m = plain.model
     nominal = {"joint_damping": 0.01, "joint_friction": 0.0, "armature": 0.01, "friction": 1.0, "kp_factor": 1.0,
-               "kd_factor": 1.0, "motor_strength": 1.0, "log10_impratio": 1.0, "elliptic_cone": 0.0}
+               "kd_factor": 1.0, "motor_strength": 1.0, "log10_impratio": 1.0, "elliptic_cone": 0.0,
+               "contact_softness": 0.0}
     assert all(np.all(plain.params[k] == nominal.get(k, 0.0)) for k in _genvs.GO2_RANDOMIZATION)
     assert not hasattr(plain, "dof_damping") and (m.opt.impratio, m.opt.cone) == (10, _gmj.mjtCone.mjCONE_PYRAMIDAL)
     _go2_step_matches(plain, [_gmj.MjModel.from_xml_path(plain.xml)] * 4)
@@ -1478,6 +1481,7 @@ def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
     np.testing.assert_allclose(men.dof_frictionloss[robot.dadr], 0.2)
     assert np.all(men.geom_condim[robot.feet] == 6) and np.all(men.geom_priority[robot.feet] == 1)
     np.testing.assert_allclose(men.geom_friction[robot.feet], [[0.8, 0.02, 0.01]] * 4)
+    np.testing.assert_allclose(men.geom_solimp[robot.feet, :3], [_genvs.GO2_SOLIMP[1]] * 4)  # contact_softness 1
     # Every variant's parameters lie inside the training ranges, and every variant runs in the deploy loop.
     ranges = _genvs.GO2_RANDOMIZATION
     for name, v in go2_deploy.VARIANTS.items():
