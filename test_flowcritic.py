@@ -1503,6 +1503,19 @@ def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
     assert strip(as_json) == strip(named) and as_json["segments"]
 
 
+def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad_input():
+    script = _gos.path.join(_gos.path.dirname(_gos.path.abspath(__file__)), "results", "go2_tracking.py")
+    run = lambda *a: _sp.run([_sys.executable, script, *a], capture_output=True, text=True, timeout=300)
+    ok = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--split", "contact_softness")
+    assert ok.returncode == 0, ok.stderr
+    out = _gjson.loads(ok.stdout.strip().splitlines()[-1])
+    assert out["cmd"] == [0.5, 0, 0] and out["envs"] == 4 and len(out["vel"]) == 3
+    assert 0.2 < out["vel"][0] < 0.8  # the shipped policy walks forward when asked, in its own training env
+    for bad in (["--split", "nope"], ["--steps", "50"], ["--policy", __file__]):
+        proc = run(*bad)
+        assert proc.returncode != 0 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
 def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
     _untrained_policy(tmp_path / "obs48.pt", net_obs_dim=48)  # metadata says 45, the network wants 48
     _untrained_policy(tmp_path / "meta48.pt", net_obs_dim=48, meta_obs_dim=48)  # obs_dim != sum of obs_terms
