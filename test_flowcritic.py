@@ -692,6 +692,19 @@ def test_grid_driver_stopped_by_a_signal_keeps_its_runs_and_starts_nothing(tmp_p
     assert not (tmp_path / "out" / "runs.csv").exists()
 
 
+def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_before_the_fifth():
+    _sys.path.insert(0, _os.path.join(ROOT, "results"))
+    import grid
+
+    jobs = grid.grid(grid.TASKS, range(1, 6), range(1, 4))
+    assert len(jobs) == len(set(jobs))
+    kinds = [("main" if c in ("flow", "mse") and v == "cpu" else "base" if c in ("avc", "cve", "qd") else "other")
+             for _, c, v, _ in jobs]
+    assert [k for k in kinds if k != "other"] == ["main"] * 50 + ["base"] * 45
+    base = [t for (t, c, _, _), k in zip(jobs, kinds) if k == "base"]
+    assert set(base[:36]) == set(grid.TASKS[:4]) and set(base[36:]) == {grid.TASKS[4]}
+
+
 def test_results_table_from_a_synthetic_csv():
     _sys.path.insert(0, _os.path.join(ROOT, "results"))
     import grid
