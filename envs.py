@@ -1040,6 +1040,9 @@ class Go2(MujocoVecEnv):
     }
     tracking_sigma = 0.25  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
     foot_height_target = 0.1  # m, feet_height's swing peak (mujoco_playground Go1 max_foot_height: 0.1 flat)
+    # feet_air_time pays (air time - this) at each touchdown: legged_gym 0.5 s, mujoco_playground Go1/Go2 0.1 s.
+    # At 0.5 s a trot's 0.2-0.3 s swings are charged at every step, which standing still never is.
+    feet_air_time_target = 0.5
     command_range = np.array([1.0, 0.6, 1.0])  # |vx|, |vy| m/s, |yaw rate| rad/s
     command_resample_steps = 250  # every 5 s
     # legged_gym commands.heading_command: draw a heading in [-pi, pi] instead of a yaw rate; the yaw-rate
@@ -1064,7 +1067,7 @@ class Go2(MujocoVecEnv):
     @classmethod
     def check_args(cls, num_envs, seed=0, device="cpu", **options):
         options = super().check_args(num_envs, seed, device, **options)
-        for k in ("tracking_sigma", "foot_height_target"):
+        for k in ("tracking_sigma", "foot_height_target", "feet_air_time_target"):
             if not 0 < options.get(k, getattr(cls, k)) < np.inf:
                 raise ValueError(f"{cls.__name__}: {k} must be a finite number > 0, got {options[k]}")
         if not all(0 <= p <= 1 for p in options.get("command_nonzero_prob", cls.command_nonzero_prob)):
@@ -1263,7 +1266,8 @@ class Go2(MujocoVecEnv):
             "torques": reward_torques(self.tau),
             "dof_acc": reward_dof_acc(self.joint_vel, before["qd"], self.dt),
             "action_rate": reward_action_rate(action, before["action"]),
-            "feet_air_time": reward_feet_air_time(self.air_time_at_touchdown, self.first_contact, cmd),
+            "feet_air_time": reward_feet_air_time(self.air_time_at_touchdown, self.first_contact, cmd,
+                                                  self.feet_air_time_target),
             "feet_height": reward_feet_height(self.swing_peak_at_touchdown, self.first_contact, cmd,
                                               self.foot_height_target),
             "collision": reward_collision(self.contacts([f"{l}_{p}" for p in ("thigh", "calf")

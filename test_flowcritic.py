@@ -1158,6 +1158,27 @@ def test_go2_history_frames_are_the_observations_the_policy_saw():
     env.close()
 
 
+def test_go2_feet_air_time_pays_air_time_past_its_target_at_each_touchdown():
+    for target in (0.5, 0.1):  # legged_gym's default, mujoco_playground's
+        env = _go2_make("Go2", 8, randomize=True, feet_air_time_target=target)
+        env.reset()
+        env.commands[:4] = [0.5, 0.0, 0.0]  # moving: paid
+        env.commands[4:] = 0.0  # standing: never paid
+        touchdowns = 0
+        for _ in range(60):
+            before = env.pre_step()
+            env.step(torch.randn(8, 12) * 0.5)
+            term = env.reward_terms(before, env.last_action)["feet_air_time"]
+            kept = env.ep_length > 0
+            brute = [sum(env.air_time_at_touchdown[i, f] - target for f in range(4) if env.first_contact[i, f])
+                     * (np.hypot(*env.commands[i, :2]) > 0.1) for i in range(8)]
+            np.testing.assert_allclose(term[kept], (1.0 * np.array(brute) * env.dt)[kept])
+            touchdowns += env.first_contact[:4].sum()
+        assert touchdowns > 0
+    with pytest.raises(ValueError, match="feet_air_time_target must be a finite number > 0"):
+        _go2_make("Go2", 2, feet_air_time_target=0.0)
+
+
 def test_go2_feet_height_rewards_the_swing_peak_at_touchdown():
     env = _go2_make("Go2", 8, randomize=True, reward_scales={"feet_height": -1.0}, foot_height_target=0.08)
     env.reset()
@@ -1524,6 +1545,12 @@ def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad
     out = _gjson.loads(ok.stdout.strip().splitlines()[-1])
     assert out["cmd"] == [0.5, 0, 0] and out["envs"] == 4 and len(out["vel"]) == 3
     assert 0.2 < out["vel"][0] < 0.8  # the shipped policy walks forward when asked, in its own training env
+    stand = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--shown-cmd", "0", "0", "0")
+    assert stand.returncode == 0, stand.stderr
+    stand = _gjson.loads(stand.stdout.strip().splitlines()[-1])
+    assert stand["shown_cmd"] == [0, 0, 0] and abs(stand["vel"][0]) < 0.1  # shown no command, it stands
+    # the reward scores the true command: standing earns less of the tracking term than walking
+    assert stand["reward_terms"]["tracking_lin_vel"] < 0.7 * out["reward_terms"]["tracking_lin_vel"]
     for bad in (["--split", "nope"], ["--steps", "50"], ["--policy", __file__]):
         proc = run(*bad)
         assert proc.returncode != 0 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

@@ -2,12 +2,17 @@
 
     python results/go2_tracking.py --policy assets/go2/policy.pt --cmd 0 0.4 0
 
---envs robots of the flat Go2 task, with the randomisation table, the pushes and the observation noise
+--envs robots of a Go2 task (--task), with the randomisation table, the pushes and the observation noise
 on (as in training), hold one constant command; the deterministic policy (the exported actor mean) runs --steps
 control steps. Printed as one JSON line: the mean body-frame velocity (vx, vy, yaw rate) over all
-envs after the first 2 s, the falls (episodes ended by termination), and vy for the envs below and
-above the median of --split (a GO2_RANDOMIZATION quantity). A gap that is already here is a gap of
-training, not of transfer to another model.
+envs after the first 2 s, the falls (episodes ended by termination), vy for the envs below and
+above the median of --split (a GO2_RANDOMIZATION quantity), and the task's reward per step with its
+terms. A gap that is already here is a gap of training, not of transfer to another model.
+
+--shown-cmd shows the policy another command than the one the reward scores, e.g. 0 0 0 to see what
+standing still earns under --cmd:
+
+    python results/go2_tracking.py --cmd 0.5 0 0 --shown-cmd 0 0 0
 """
 import argparse
 import json
@@ -26,6 +31,11 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default=os.path.join(ROOT, "assets/go2/policy.pt"), help="exported Go2 policy")
     p.add_argument("--cmd", type=float, nargs=3, default=(0.0, 0.4, 0.0), metavar=("VX", "VY", "WZ"))
+    p.add_argument("--shown-cmd", type=float, nargs=3, metavar=("VX", "VY", "WZ"),
+                   help="the command in the policy's observation (default: --cmd)")
+    p.add_argument("--task", default="Go2", choices=("Go2", "Go2Clutter"))
+    p.add_argument("--env-kwargs", default="{}", help="task options as JSON, as flowcritic.py takes them "
+                   "(e.g. reward settings: the velocities do not depend on them, the reward does)")
     p.add_argument("--envs", type=int, default=64)
     p.add_argument("--steps", type=int, default=400, help="control steps (50 per second)")
     p.add_argument("--split", default="joint_damping", help="a GO2_RANDOMIZATION quantity")
@@ -35,6 +45,11 @@ def main():
         sys.exit("error: --envs must be >= 2 and --steps > 100 (the first 2 s are not counted)")
     if a.split not in envs.GO2_RANDOMIZATION:
         sys.exit(f"error: --split {a.split!r} is not one of {', '.join(envs.GO2_RANDOMIZATION)}")
+    try:
+        kwargs = json.loads(a.env_kwargs)
+        assert isinstance(kwargs, dict)
+    except (ValueError, AssertionError):
+        sys.exit(f"error: --env-kwargs must be a JSON object, got {a.env_kwargs!r}")
     extra = {"metadata.json": ""}
     try:
         policy = torch.jit.load(a.policy, map_location="cpu", _extra_files=extra)
@@ -44,21 +59,33 @@ def main():
     if meta.get("robot") != "go2":
         sys.exit(f"error: --policy {a.policy} is a policy for {meta.get('env')}, not a Go2")
     torch.set_num_threads(1)
-    env = envs.make("Go2", num_envs=a.envs, seed=a.seed, history=meta.get("obs_history", 1),
-                    command_resample_steps=10**9, max_episode_steps=10**9)
-    obs, vel, falls = env.reset(), [], 0
+    try:
+        env = envs.make(a.task, num_envs=a.envs, seed=a.seed, **{**kwargs, "history": meta.get("obs_history", 1),
+                        "command_resample_steps": 10**9, "max_episode_steps": 10**9})
+    except (TypeError, ValueError) as e:
+        sys.exit(f"error: --env-kwargs: {e}")
+    shown = a.cmd if a.shown_cmd is None else a.shown_cmd
+    cmd_cols = [f * envs.GO2_FRAME_DIM + 6 + i for f in range(env.history) for i in range(3)]  # after gyro, gravity
+    obs, vel, falls, reward, terms = env.reset(), [], 0, [], []
     with torch.no_grad():
         for t in range(a.steps):
-            env.commands[:] = a.cmd  # the command the policy sees from this step on
-            obs, _, terminated, _, _ = env.step(policy(obs))
+            env.commands[:] = a.cmd  # the command the reward scores from this step on
+            obs[:, cmd_cols] = torch.as_tensor(np.tile(np.multiply(shown, envs.GO2_OBS_SCALES["command"]), env.history),
+                                               dtype=obs.dtype)  # every frame shows it
+            obs, r, terminated, _, info = env.step(policy(obs))
             falls += int(terminated.sum())
             if t >= 100:
                 vel.append(np.concatenate([env.base_lin_vel[:, :2], env.base_ang_vel[:, 2:]], 1))
+                reward.append(float(r.mean()))
+                terms.append(info["reward_terms"])
     vel = np.mean(vel, 0)
+    terms = {k: round(float(np.mean([d[k] for d in terms])), 5) for k in terms[0]}
     low = env.params[a.split] < np.median(env.params[a.split])
-    print(json.dumps({"cmd": list(a.cmd), "vel": vel.mean(0).round(3).tolist(), "falls": falls, "envs": a.envs,
+    print(json.dumps({"task": a.task, "cmd": list(a.cmd), "shown_cmd": list(shown), "vel": vel.mean(0).round(3).tolist(), "falls": falls, "envs": a.envs,
                       "split": a.split, f"vy_low_{a.split}": round(float(vel[low, 1].mean()), 3),
-                      f"vy_high_{a.split}": round(float(vel[~low, 1].mean()), 3)}))
+                      f"vy_high_{a.split}": round(float(vel[~low, 1].mean()), 3),
+                      "reward_per_step": round(float(np.mean(reward)), 5),
+                      "reward_terms": {k: v for k, v in terms.items() if v}}))
 
 
 if __name__ == "__main__":
