@@ -1540,10 +1540,11 @@ def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
 def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad_input():
     script = _gos.path.join(_gos.path.dirname(_gos.path.abspath(__file__)), "results", "go2_tracking.py")
     run = lambda *a: _sp.run([_sys.executable, script, *a], capture_output=True, text=True, timeout=300)
-    ok = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--split", "contact_softness")
+    ok = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--split", "contact_softness",
+             "--action-noise", "0.24")  # the exploration noise of its training
     assert ok.returncode == 0, ok.stderr
     out = _gjson.loads(ok.stdout.strip().splitlines()[-1])
-    assert out["cmd"] == [0.5, 0, 0] and out["envs"] == 4 and len(out["vel"]) == 3
+    assert out["cmd"] == [0.5, 0, 0] and out["envs"] == 4 and len(out["vel"]) == 3 and out["action_noise"] == 0.24
     assert 0.2 < out["vel"][0] < 0.8  # the shipped policy walks forward when asked, in its own training env
     stand = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--shown-cmd", "0", "0", "0")
     assert stand.returncode == 0, stand.stderr
@@ -1551,7 +1552,8 @@ def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad
     assert stand["shown_cmd"] == [0, 0, 0] and abs(stand["vel"][0]) < 0.1  # shown no command, it stands
     # the reward scores the true command: standing earns less of the tracking term than walking
     assert stand["reward_terms"]["tracking_lin_vel"] < 0.7 * out["reward_terms"]["tracking_lin_vel"]
-    for bad in (["--split", "nope"], ["--steps", "50"], ["--policy", __file__]):
+    for bad in (["--split", "nope"], ["--steps", "50"], ["--policy", __file__], ["--action-noise", "-1"],
+                ["--env-kwargs", "[1]"], ["--env-kwargs", '{"nope": 1}']):
         proc = run(*bad)
         assert proc.returncode != 0 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 

@@ -34,6 +34,8 @@ def main():
     p.add_argument("--shown-cmd", type=float, nargs=3, metavar=("VX", "VY", "WZ"),
                    help="the command in the policy's observation (default: --cmd)")
     p.add_argument("--task", default="Go2", choices=("Go2", "Go2Clutter"))
+    p.add_argument("--action-noise", type=float, default=0.0,
+                   help="std of Gaussian noise added to every action, as the stochastic policy of training samples it")
     p.add_argument("--env-kwargs", default="{}", help="task options as JSON, as flowcritic.py takes them "
                    "(e.g. reward settings: the velocities do not depend on them, the reward does)")
     p.add_argument("--envs", type=int, default=64)
@@ -43,6 +45,8 @@ def main():
     a = p.parse_args()
     if a.envs < 2 or a.steps <= 100:
         sys.exit("error: --envs must be >= 2 and --steps > 100 (the first 2 s are not counted)")
+    if not 0 <= a.action_noise < float("inf"):
+        sys.exit(f"error: --action-noise must be a finite std >= 0, got {a.action_noise}")
     if a.split not in envs.GO2_RANDOMIZATION:
         sys.exit(f"error: --split {a.split!r} is not one of {', '.join(envs.GO2_RANDOMIZATION)}")
     try:
@@ -65,6 +69,7 @@ def main():
     except (TypeError, ValueError) as e:
         sys.exit(f"error: --env-kwargs: {e}")
     shown = a.cmd if a.shown_cmd is None else a.shown_cmd
+    gen = torch.Generator().manual_seed(a.seed)
     cmd_cols = [f * envs.GO2_FRAME_DIM + 6 + i for f in range(env.history) for i in range(3)]  # after gyro, gravity
     obs, vel, falls, reward, terms = env.reset(), [], 0, [], []
     with torch.no_grad():
@@ -72,7 +77,8 @@ def main():
             env.commands[:] = a.cmd  # the command the reward scores from this step on
             obs[:, cmd_cols] = torch.as_tensor(np.tile(np.multiply(shown, envs.GO2_OBS_SCALES["command"]), env.history),
                                                dtype=obs.dtype)  # every frame shows it
-            obs, r, terminated, _, info = env.step(policy(obs))
+            action = policy(obs)
+            obs, r, terminated, _, info = env.step(action + a.action_noise * torch.randn(action.shape, generator=gen))
             falls += int(terminated.sum())
             if t >= 100:
                 vel.append(np.concatenate([env.base_lin_vel[:, :2], env.base_ang_vel[:, 2:]], 1))
@@ -81,7 +87,7 @@ def main():
     vel = np.mean(vel, 0)
     terms = {k: round(float(np.mean([d[k] for d in terms])), 5) for k in terms[0]}
     low = env.params[a.split] < np.median(env.params[a.split])
-    print(json.dumps({"task": a.task, "cmd": list(a.cmd), "shown_cmd": list(shown), "vel": vel.mean(0).round(3).tolist(), "falls": falls, "envs": a.envs,
+    print(json.dumps({"task": a.task, "cmd": list(a.cmd), "shown_cmd": list(shown), "action_noise": a.action_noise, "vel": vel.mean(0).round(3).tolist(), "falls": falls, "envs": a.envs,
                       "split": a.split, f"vy_low_{a.split}": round(float(vel[low, 1].mean()), 3),
                       f"vy_high_{a.split}": round(float(vel[~low, 1].mean()), 3),
                       "reward_per_step": round(float(np.mean(reward)), 5),
