@@ -714,10 +714,12 @@ def test_results_table_from_a_synthetic_csv():
     rows += [dict(env="Ant", critic=c, variant="cpu", seed=s, eval_return=v)
              for c, vals in (("flow", [1, 5, 9]), ("mse", [2, 6, 8])) for s, v in enumerate(vals)]
     rows += [dict(env="Ant", critic="mse", variant="no_vclip", seed=9, eval_return=1e6)]  # not the cpu variant
+    rows += [dict(env="Ant", critic="avc", variant="cpu", seed=1, eval_return=3.4)]  # one seed: no std
     md = grid.table(rows).splitlines()
     hopper, ant = next(l for l in md if l.startswith("| Hopper")), next(l for l in md if l.startswith("| Ant"))
     assert "**11 ± 1 (3)**" in hopper and "| 2 ± 1 (3) |" in hopper and "wins" in hopper
     assert "**5 ± 2 (3)**" in ant.split("|")[3] and "tie" in ant  # mse best on Ant, CI over 0
+    assert ant.split("|")[4].strip() == "3 (1)"
     d, lo, hi = grid.bootstrap_diff([10, 11, 12], [1, 2, 3])
     assert d == 9 and 7 <= lo <= 9 <= hi <= 11
 

@@ -193,7 +193,7 @@ def table(rows, tasks=TASKS, critics=("flow", "mse", "avc", "cve", "qd")):
             if not v:
                 cells.append("–")
                 continue
-            cell = f"{np.mean(v):.0f} ± {np.std(v):.0f} ({len(v)})"
+            cell = f"{np.mean(v):.0f} ± {np.std(v):.0f} ({len(v)})" if len(v) > 1 else f"{v[0]:.0f} (1)"  # no std of 1
             cells.append(f"**{cell}**" if c == best and len(means) > 1 else cell)
         if len(res.get((t, "flow"), [])) >= 2 and len(res.get((t, "mse"), [])) >= 2:
             d, lo, hi = bootstrap_diff(res[(t, "flow")], res[(t, "mse")])
