@@ -1548,10 +1548,12 @@ def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad
     out = _gjson.loads(ok.stdout.strip().splitlines()[-1])
     assert out["cmd"] == [0.5, 0, 0] and out["envs"] == 4 and len(out["vel"]) == 3 and out["action_noise"] == 0.24
     assert 0.2 < out["vel"][0] < 0.8  # the shipped policy walks forward when asked, in its own training env
-    stand = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--shown-cmd", "0", "0", "0")
-    assert stand.returncode == 0, stand.stderr
+    stand = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--shown-cmd", "0", "0", "0",
+                "--env-kwargs", '{"randomize": false}')
+    assert stand.returncode == 0 and "Warning" not in stand.stderr, stand.stderr
     stand = _gjson.loads(stand.stdout.strip().splitlines()[-1])
     assert stand["shown_cmd"] == [0, 0, 0] and abs(stand["vel"][0]) < 0.1  # shown no command, it stands
+    assert stand["vy_low_joint_damping"] is None  # randomisation off: one model, nothing to split
     # the reward scores the true command: standing earns less of the tracking term than walking
     assert stand["reward_terms"]["tracking_lin_vel"] < 0.7 * out["reward_terms"]["tracking_lin_vel"]
     for bad in (["--split", "nope"], ["--steps", "50"], ["--policy", __file__], ["--action-noise", "-1"],

@@ -87,9 +87,10 @@ def main():
     vel = np.mean(vel, 0)
     terms = {k: round(float(np.mean([d[k] for d in terms])), 5) for k in terms[0]}
     low = env.params[a.split] < np.median(env.params[a.split])
-    print(json.dumps({"task": a.task, "cmd": list(a.cmd), "shown_cmd": list(shown), "action_noise": a.action_noise, "vel": vel.mean(0).round(3).tolist(), "falls": falls, "envs": a.envs,
-                      "split": a.split, f"vy_low_{a.split}": round(float(vel[low, 1].mean()), 3),
-                      f"vy_high_{a.split}": round(float(vel[~low, 1].mean()), 3),
+    split_vy = lambda rows: round(float(vel[rows, 1].mean()), 3) if rows.any() and not rows.all() else None  # None: no spread
+    print(json.dumps({"task": a.task, "cmd": list(a.cmd), "shown_cmd": list(shown), "action_noise": a.action_noise,
+                      "vel": vel.mean(0).round(3).tolist(), "falls": falls, "envs": a.envs,
+                      "split": a.split, f"vy_low_{a.split}": split_vy(low), f"vy_high_{a.split}": split_vy(~low),
                       "reward_per_step": round(float(np.mean(reward)), 5),
                       "reward_terms": {k: v for k, v in terms.items() if v}}))
 
