@@ -1041,7 +1041,7 @@ class Go2(MujocoVecEnv):
     tracking_sigma = 0.25  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
     foot_height_target = 0.1  # m, feet_height's swing peak (mujoco_playground Go1 max_foot_height: 0.1 flat)
     # feet_air_time pays (air time - this) at each touchdown: legged_gym 0.5 s, mujoco_playground Go1/Go2 0.1 s.
-    # At 0.5 s a trot's 0.2-0.3 s swings are charged at every step, which standing still never is.
+    # At 0.5 s short swings (the shipped policy's average ~0.12 s) are charged at every step; standing never is.
     feet_air_time_target = 0.5
     command_range = np.array([1.0, 0.6, 1.0])  # |vx|, |vy| m/s, |yaw rate| rad/s
     command_resample_steps = 250  # every 5 s

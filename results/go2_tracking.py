@@ -70,13 +70,15 @@ def main():
         sys.exit(f"error: --env-kwargs: {e}")
     shown = a.cmd if a.shown_cmd is None else a.shown_cmd
     gen = torch.Generator().manual_seed(a.seed)
-    cmd_cols = [f * envs.GO2_FRAME_DIM + 6 + i for f in range(env.history) for i in range(3)]  # after gyro, gravity
+    names = list(envs.GO2_OBS_SCALES)  # the frame's layout: each term's columns in this order
+    start = sum(len(envs.GO2_OBS_SCALES[k]) for k in names[:names.index("command")])
+    cmd_cols = [f * envs.GO2_FRAME_DIM + start + i for f in range(env.history) for i in range(3)]
+    shown_obs = torch.as_tensor(np.tile(np.multiply(shown, envs.GO2_OBS_SCALES["command"]), env.history))
     obs, vel, falls, reward, terms = env.reset(), [], 0, [], []
     with torch.no_grad():
         for t in range(a.steps):
             env.commands[:] = a.cmd  # the command the reward scores from this step on
-            obs[:, cmd_cols] = torch.as_tensor(np.tile(np.multiply(shown, envs.GO2_OBS_SCALES["command"]), env.history),
-                                               dtype=obs.dtype)  # every frame shows it
+            obs[:, cmd_cols] = shown_obs.to(obs.dtype)  # every frame shows it
             action = policy(obs)
             obs, r, terminated, _, info = env.step(action + a.action_noise * torch.randn(action.shape, generator=gen))
             falls += int(terminated.sum())
