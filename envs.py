@@ -659,6 +659,9 @@ class GymnasiumVecEnv:
         for k, v in kwargs.items():
             if isinstance(params.get(k), bool):
                 _option(name, k, v, params[k])
+        with gym.make(name, **kwargs) as probe:
+            if not all(isinstance(space, gym.spaces.Box) for space in (probe.observation_space, probe.action_space)):
+                raise ValueError(f"{name}: only Box observation and action spaces are supported")
         return kwargs
 
     def __init__(self, name, num_envs, seed=0, device="cpu", **kwargs):
@@ -667,8 +670,6 @@ class GymnasiumVecEnv:
         self.envs = gym.vector.SyncVectorEnv([lambda: gym.make(name, **kwargs) for _ in range(num_envs)],
                                              autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
-        if not isinstance(obs_space, gym.spaces.Box) or not isinstance(act_space, gym.spaces.Box):
-            raise ValueError(f"{name}: only Box observation and action spaces are supported")
         self.obs_dim = self.critic_obs_dim = int(np.prod(obs_space.shape))
         self.act_dim = int(np.prod(act_space.shape))
         self._low, self._high = act_space.low.astype(np.float64), act_space.high.astype(np.float64)
@@ -879,7 +880,7 @@ def bench(env_name, num_envs, steps, gym_envs, threads, rounds=5):
     return rows
 
 
-class _Parser(argparse.ArgumentParser):
+class OneLineParser(argparse.ArgumentParser):
     def error(self, message):  # argparse would print its usage block too: bad input gets one line
         sys.exit(f"error: {message}")
 
@@ -891,7 +892,7 @@ def positive_int(text):
 
 
 def main():
-    p = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bench", action="store_true", help="run the throughput benchmark")
     p.add_argument("--env", default="Ant", choices=list(TASKS), help="built-in task name")
     p.add_argument("--num-envs", type=positive_int, default=1024)

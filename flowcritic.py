@@ -529,7 +529,7 @@ def load_checkpoint(path):
     except Exception as e:
         if "TorchScript" in str(e):
             raise ValueError(f"--resume: {path} is an exported policy (TorchScript), not a checkpoint")
-        raise ValueError(f"--resume: cannot read checkpoint {path}: {type(e).__name__}: {str(e).splitlines()[0]}")
+        raise ValueError(f"--resume: {path} is not a checkpoint written by flowcritic.py ({type(e).__name__})")
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"--resume: {path} is not a {CHECKPOINT_FORMAT} checkpoint written by flowcritic.py")
     return ckpt
@@ -1126,7 +1126,12 @@ def cli(cls, argv, default):
 def parse_args(argv):
     """Command line -> Args. Defaults come from --preset; with --resume, from the run it continues,
     of which only the run-time settings (RUNTIME_FIELDS) may change."""
-    preset = argv[argv.index("--preset") + 1] if "--preset" in argv[:-1] else Args.preset
+    preset = Args.preset
+    for flag, value in zip(argv, argv[1:] + [None]):  # --preset X or --preset=X; the last one wins, as in tyro
+        if flag.startswith("--preset="):
+            preset = flag.partition("=")[2]
+        elif flag == "--preset" and value is not None:
+            preset = value
     if preset not in PRESETS:
         raise ValueError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
     args = cli(Args, argv, replace(Args(), preset=preset, **PRESETS[preset]))
@@ -1140,6 +1145,9 @@ def parse_args(argv):
             if getattr(args, k) != getattr(saved, k):
                 raise ValueError(f"--resume continues a run as it was: --{k.replace('_', '-')} is "
                                  f"{getattr(saved, k)!r} in that run (got {getattr(args, k)!r}); start a new run instead")
+        if args.bench and saved.critic != "flow":
+            raise ValueError(f"--bench --resume compares a trained flow field in bf16 and fp32: {args.resume} is a "
+                             f"--critic {saved.critic} run")
     check_args(args)
     return args
 

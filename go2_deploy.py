@@ -147,8 +147,11 @@ def parse_args(argv=None):
         if e.code in (0, None):  # --help
             raise
         lines = [line.strip(" │╭╮╰╯─") for line in err.getvalue().splitlines()[1:]]
-        message = " ".join(lines[:lines.index("")] if "" in lines else lines) or "bad command line"
-        raise DeployError(message.removeprefix("Error parsing "))
+        message = (" ".join(lines[:lines.index("")] if "" in lines else lines) or "bad command line").removeprefix(
+            "Error parsing ")
+        if message.startswith("--cmd: no type matching"):  # tyro names the tuple type, not what to type
+            message = "--cmd takes three numbers: VX VY WZ (m/s, m/s, rad/s)"
+        raise DeployError(message)
     sys.stderr.write(err.getvalue())
     return args
 

@@ -352,6 +352,20 @@ def test_resume_refuses_flags_that_change_the_run(tmp_path, flag):
     assert _files(tmp_path) == before
 
 
+def test_bench_resume_refuses_a_checkpoint_without_a_flow_field(tmp_path):
+    assert _run(*TINY, "--critic", "mse", "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
+    p = _run("--bench", "--resume", str(tmp_path / "checkpoint.pt"))
+    assert p.returncode != 0 and p.stderr.startswith("error: --bench --resume") and p.stdout == "", p.stderr
+    assert len(p.stderr.splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv", [["--preset", "paper"], ["--preset=paper"], ["--preset", "cpu", "--preset=paper"]])
+def test_preset_is_read_in_either_spelling(argv):
+    args, table1 = fc.parse_args([*argv, "--env", "Hopper"]), fc.Args()  # the paper preset is Args' defaults
+    assert args.preset == "paper" and all(getattr(args, k) == getattr(table1, k) for k in fc.PRESETS["cpu"])
+    assert fc.parse_args(["--preset=paper", "--num-envs", "8"]).num_envs == 8  # explicit flags still win
+
+
 def test_resuming_a_finished_run_rewrites_nothing(tmp_path):
     assert _run(*TINY, "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
     before = _files(tmp_path)
@@ -722,6 +736,14 @@ def test_results_table_from_a_synthetic_csv():
     assert ant.split("|")[4].strip() == "3 (1)"
     d, lo, hi = grid.bootstrap_diff([10, 11, 12], [1, 2, 3])
     assert d == 9 and 7 <= lo <= 9 <= hi <= 11
+
+
+def test_grid_report_into_another_folder_leaves_the_readme_alone(tmp_path):
+    readme = open(_os.path.join(ROOT, "README.md"), "rb").read()
+    p = _sp.run([_sys.executable, _os.path.join(ROOT, "results", "grid.py"), "--report", "--out", str(tmp_path)],
+                capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert open(_os.path.join(ROOT, "README.md"), "rb").read() == readme
 
 # ===================================================================== envs.py (benchmarks)
 import gymnasium as _gym
@@ -1750,6 +1772,11 @@ BAD_CLI = [
     ("flowcritic.py", ["--init-from", "{inputs}/garbage.pt"]),
     ("flowcritic.py", ["--env", "Hopper", "--init-from", "{inputs}/ant.pt"]),  # another task's actor
     ("flowcritic.py", ["--init-std", "0"]),
+    ("flowcritic.py", ["--env", "CartPole-v1"]),  # discrete actions
+    ("results/grid.py", ["--tasks", "Nope"]),
+    ("results/grid.py", ["--jobs", "two"]),
+    ("results/go2_tracking.py", ["--cmd", "0.5", "0"]),
+    ("results/distribution.py", ["--ckpt", "{inputs}/garbage.pt"]),
 ]
 
 

@@ -24,7 +24,7 @@ import flowcritic as fc  # noqa: E402
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = envs.OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ckpt", required=True, help="checkpoint.pt of a flow run on a built-in MuJoCo task")
     p.add_argument("--states", type=int, default=200, help="states to test")
     p.add_argument("--rollouts", type=int, default=32, help="Monte-Carlo rollouts per state")
@@ -40,7 +40,7 @@ def main():
     try:
         ckpt = fc.load_checkpoint(a.ckpt)
     except ValueError as e:
-        sys.exit(f"error: {e}")
+        sys.exit(f"error: {str(e).replace('--resume', '--ckpt', 1)}")
     args = fc.Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["args"].items()
                       if k in fc.Args.__dataclass_fields__})
     if args.critic != "flow" or args.env not in envs.TASKS or args.env.startswith("Go2"):

@@ -28,7 +28,7 @@ import envs  # noqa: E402
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = envs.OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default=os.path.join(ROOT, "assets/go2/policy.pt"), help="exported Go2 policy")
     p.add_argument("--cmd", type=float, nargs=3, default=(0.0, 0.4, 0.0), metavar=("VX", "VY", "WZ"))
     p.add_argument("--shown-cmd", type=float, nargs=3, metavar=("VX", "VY", "WZ"),

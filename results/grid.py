@@ -287,19 +287,27 @@ def report(out, readme):
     print(md)
 
 
+class OneLineParser(argparse.ArgumentParser):
+    def error(self, message):  # as envs.OneLineParser (not imported: --report needs neither torch nor mujoco)
+        sys.exit(f"error: {message}")
+
+
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--jobs", type=int, default=2, help="runs at a time (each on one thread)")
     p.add_argument("--report", action="store_true", help="only rebuild the figures and the README table")
     p.add_argument("--out", default=os.path.join(ROOT, "results"), help="folder of runs.csv, curves.csv, figures")
     p.add_argument("--runs-dir", default=os.path.join(ROOT, "runs", "grid"), help="run folders (checkpoints)")
-    p.add_argument("--readme", default=os.path.join(ROOT, "README.md"), help="README whose table is rebuilt ('' = none)")
+    p.add_argument("--readme", help="README whose table is rebuilt ('' = none; default: the repository's, "
+                   "when --out is the repository's results/)")
     p.add_argument("--steps", type=int, default=1_000_000, help="env steps per run")
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     p.add_argument("--seeds", type=int, default=5, help="seeds of flow and mse (the baselines get min(3, this))")
     p.add_argument("--only", nargs="+", default=list(PARTS), choices=PARTS, help="parts of the grid to run")
     p.add_argument("--extra", default="", help="extra flowcritic.py flags for new runs (e.g. for a quick test)")
     a = p.parse_args()
+    if a.readme is None:  # another --out is another grid: it must not rewrite this repository's table
+        a.readme = os.path.join(ROOT, "README.md") if os.path.abspath(a.out) == os.path.join(ROOT, "results") else ""
     if a.jobs < 1 or a.steps < 1 or a.seeds < 1:
         sys.exit("error: --jobs, --steps and --seeds must be >= 1")
     if not os.path.isdir(a.out) or not os.access(a.out, os.W_OK):
