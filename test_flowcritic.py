@@ -706,7 +706,7 @@ def test_grid_driver_stopped_by_a_signal_keeps_its_runs_and_starts_nothing(tmp_p
     assert not (tmp_path / "out" / "runs.csv").exists()
 
 
-def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_before_the_fifth():
+def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_and_the_fifth_last():
     _sys.path.insert(0, _os.path.join(ROOT, "results"))
     import grid
 
@@ -717,6 +717,10 @@ def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_before_the_f
     assert [k for k in kinds if k != "other"] == ["main"] * 50 + ["base"] * 45
     base = [t for (t, c, _, _), k in zip(jobs, kinds) if k == "base"]
     assert set(base[:36]) == set(grid.TASKS[:4]) and set(base[36:]) == {grid.TASKS[4]}
+    after_main = max(i for i, k in enumerate(kinds) if k == "main") + 1
+    assert kinds[after_main + 36:] == ["other"] * (len(jobs) - after_main - 45) + ["base"] * 9  # ablations, Table I
+    assert grid.grid(grid.TASKS, range(1, 6), range(1, 4), ("baselines",)) == [j for j, k in zip(jobs, kinds)
+                                                                               if k == "base"]
 
 
 def test_results_table_from_a_synthetic_csv():

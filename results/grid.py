@@ -45,20 +45,21 @@ def grid(tasks, seeds_main, seeds_base, parts=PARTS):
     """(env, critic, variant, seed) in the order they run: flow and mse on every task and seed first,
     except that the first seed of the ablations runs right after flow and mse on the ablation task
     (it is what says why FlowCritic loses there), and that the baselines reach 3 seeds on four tasks
-    before the fifth."""
+    first (the issue's bar), then the ablations and the Table I contrast, then the baselines on the fifth
+    task (Humanoid, the slowest: 9 runs that would hold back the rest for ~4 hours)."""
     abl = lambda seeds: [(ABLATION_TASK, "flow", v, s) for s in seeds for v in ABLATIONS if ABLATION_TASK in tasks]
     main = lambda seeds: [(t, c, "cpu", s) for s in seeds for t in tasks for c in ("flow", "mse")]
     first = [j for j in main(seeds_main[:1]) if j[0] == ABLATION_TASK]
     base = lambda ts: [(t, c, "cpu", s) for s in seeds_base for t in ts for c in ("avc", "cve", "qd")]
-    jobs = {
-        "main": first + (abl(seeds_base[:1]) if "ablations" in parts else [])
-        + [j for j in main(seeds_main) if j not in first],
-        # the first four tasks get every baseline seed before the fifth (Humanoid, the slowest) gets any
-        "baselines": base(tasks[:4]) + base(tasks[4:]),
-        "ablations": abl(seeds_base[1:]) if "main" in parts else abl(seeds_base),
-        "table1": [(t, c, "table1", s) for s in seeds_base for t in tasks[:2] for c in ("flow", "mse")],
-    }
-    return [j for p in parts for j in jobs[p]]
+    order = [
+        ("main", first + (abl(seeds_base[:1]) if "ablations" in parts else [])
+         + [j for j in main(seeds_main) if j not in first]),
+        ("baselines", base(tasks[:4])),
+        ("ablations", abl(seeds_base[1:]) if "main" in parts else abl(seeds_base)),
+        ("table1", [(t, c, "table1", s) for s in seeds_base for t in tasks[:2] for c in ("flow", "mse")]),
+        ("baselines", base(tasks[4:])),
+    ]
+    return [j for p, part in order if p in parts for j in part]
 
 
 def read_csv(path):
