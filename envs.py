@@ -1501,10 +1501,19 @@ class Go2Clutter(Go2):
     each episode start the obstacles are scattered over a disk of clutter_radius around the robot (none
     within clutter_clear of it); an obstacle that falls more than clutter_radius away is placed again in
     the ring clutter_clear..clutter_radius around the robot, so it walks in clutter of the same density all
-    episode. The critic also sees the 7 x 5 grid of terrain heights (Go2.height_samples)."""
+    episode. The critic also sees the 7 x 5 grid of terrain heights (Go2.height_samples).
+
+    clutter_levels > 1 adds a terrain curriculum in legged_gym's manner: at level l (0 .. clutter_levels - 1)
+    every obstacle is sunk into the floor so that (l + 1) / clutter_levels of its height stands out. An
+    env starts on a level up to init_max_level; at each episode's end it moves up a level if the robot
+    covered more than 60 % of the path its commands asked for over a whole episode (an early fall covers
+    less), down if less than 30 %, and from above the top level to a random one. Episodes whose commands
+    asked for less than 1 m leave the level as it is. clutter_levels = 1: every obstacle at full height."""
 
     fields = Go2.fields + ("mocap_pos", "mocap_quat")  # the obstacles' poses, per env
     clutter_radius, clutter_clear = 2.5, 1.0  # m; 24 obstacles on the 2.5 m disk: ~1.2 per m^2
+    clutter_levels, init_max_level = 1, 3
+    positive_options = Go2.positive_options + ("clutter_levels",)
 
     def load_model(self):
         spec = mujoco.MjSpec.from_file(self.xml)
@@ -1522,9 +1531,19 @@ class Go2Clutter(Go2):
                                         for k, count, *_ in GO2_CLUTTER for i in range(count)])
         return model
 
+    @classmethod
+    def check_args(cls, num_envs, seed=0, device="cpu", **options):
+        options = super().check_args(num_envs, seed, device, **options)
+        if options.get("init_max_level", cls.init_max_level) < 0:
+            raise ValueError(f"Go2Clutter: init_max_level must be >= 0, got {options['init_max_level']}")
+        return options
+
     def __init__(self, num_envs, seed=0, device="cpu", **options):
         self.obstacle_yaw = np.zeros((num_envs, sum(count for _, count, *_ in GO2_CLUTTER)))
+        self.walked, self.asked = np.zeros(num_envs), np.zeros(num_envs)  # this episode's paths, m
         super().__init__(num_envs, seed=seed, device=device, **options)
+        top = min(self.init_max_level, self.clutter_levels - 1)
+        self.level = np.random.default_rng(seed + 1).integers(0, top + 1, num_envs)
 
     def _place(self, rows, cols, r_min):
         """Obstacles cols[i] of envs rows[i] at random in the ring r_min..clutter_radius around the robot."""
@@ -1533,11 +1552,21 @@ class Go2Clutter(Go2):
         phi, yaw = self.rng.uniform(-np.pi, np.pi, (2, n))
         m = self.obstacle_mocap[cols]
         self.mocap_pos[rows, m, :2] = self.qpos[rows, :2] + r[:, None] * np.stack([np.cos(phi), np.sin(phi)], 1)
-        self.mocap_pos[rows, m, 2] = self.obstacle_radius[cols]
+        # a centre at r (2 f - 1) leaves the top f = (level + 1) / clutter_levels of the obstacle's 2 r standing
+        self.mocap_pos[rows, m, 2] = self.obstacle_radius[cols] * (2 * (self.level[rows] + 1) / self.clutter_levels - 1)
         self.mocap_quat[rows, m] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1)
         self.obstacle_yaw[rows, cols] = yaw
 
     def _reset_rows(self, rows):
+        ended = rows[self.ep_length[rows] > 0]
+        if self.clutter_levels > 1 and len(ended):
+            asked = self.asked[ended] / self.ep_length[ended] * self.max_episode_steps  # a whole episode's worth
+            covered = self.walked[ended] / np.maximum(asked, 1e-9)
+            level = self.level[ended] + ((asked > 1) & (covered > 0.6)) - ((asked > 1) & (covered < 0.3))
+            top = level >= self.clutter_levels  # solved the hardest level: continue on a random one
+            level[top] = self.rng.integers(0, self.clutter_levels, top.sum())
+            self.level[ended] = np.maximum(level, 0)
+        self.walked[rows] = self.asked[rows] = 0.0
         super()._reset_rows(rows)
         k = len(self.obstacle_mocap)
         self._place(np.repeat(rows, k), np.tile(np.arange(k), len(rows)), self.clutter_clear)
@@ -1545,6 +1574,8 @@ class Go2Clutter(Go2):
 
     def _post_physics(self):
         super()._post_physics()
+        self.walked += np.linalg.norm(self.qvel[:, :2], axis=1) * self.dt
+        self.asked += np.linalg.norm(self.commands[:, :2], axis=1) * self.dt
         far = np.linalg.norm(self.obstacles_xy() - self.qpos[:, None, :2], axis=-1) > self.clutter_radius
         self._place(*np.nonzero(far), self.clutter_clear)  # takes effect at the next step's kinematics
 
@@ -1558,15 +1589,19 @@ class Go2Clutter(Go2):
         c = self.obstacles_xy()
         k = np.argpartition(np.sum((c - self.qpos[:, None, :2]) ** 2, -1), nearest - 1, 1)[:, :nearest]
         c, yaw = np.take_along_axis(c, k[..., None], 1)[:, None], np.take_along_axis(self.obstacle_yaw, k, 1)
+        z = np.take_along_axis(self.mocap_pos[:, self.obstacle_mocap, 2], k, 1)[:, None]  # centres [N, 1, k]
         r, half = self.obstacle_radius[k][:, None], self.obstacle_half[k][:, None, :, None]  # [N, 1, k(, 1)]
         u = np.stack([np.cos(yaw), np.sin(yaw)], -1)[:, None]  # axis directions [N, 1, k, 2]
         t = np.clip(np.sum((p - c) * u, -1, keepdims=True), -half, half)
         d2 = np.sum((p - c - t * u) ** 2, -1)  # squared distance to the obstacle's axis
-        h = np.where(d2 < r**2, r + np.sqrt(np.clip(r**2 - d2, 0, None)), 0.0)
-        return h.max(-1).reshape(shape)
+        h = np.where(d2 < r**2, z + np.sqrt(np.clip(r**2 - d2, 0, None)), 0.0)
+        return np.maximum(h.max(-1), 0.0).reshape(shape)  # a sunk obstacle's edge lies below the floor
 
     def privileged(self):
         return super().privileged() + [self.height_samples()]
+
+    def metrics(self):
+        return {"clutter_level": float(self.level.mean())} if self.clutter_levels > 1 else {}
 
 
 TASKS["Go2"], TASKS["Go2Stairs"], TASKS["Go2Clutter"] = Go2, Go2Stairs, Go2Clutter

@@ -1337,6 +1337,38 @@ def test_go2_clutter_builds_steps_and_its_heights_are_the_obstacles():
     np.testing.assert_array_equal(env.terrain_height(grid), env.terrain_height(grid, nearest=n_obst))
 
 
+def test_go2_clutter_curriculum_sinks_obstacles_by_level_and_moves_levels_by_the_path_covered():
+    env = _go2_make("Go2Clutter", 4, clutter_levels=4, init_max_level=1)
+    assert set(env.level) <= {0, 1} and _go2_make("Go2Clutter", 2).metrics() == {}
+    env.level[:] = [0, 1, 2, 3]
+    env.reset()
+    r, z = env.obstacle_radius, env.mocap_pos[:, env.obstacle_mocap, 2]
+    np.testing.assert_allclose(z + r, 2 * r * (env.level[:, None] + 1) / 4)  # tops at (level + 1) / 4 of 2 r
+    # Heights equal ray casts onto the floor and the sunk obstacles (level 0: a quarter of each stands out).
+    m, d, rng = env.model, _gmj.MjData(env.model), np.random.default_rng(1)
+    d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = env.qpos[0], env.mocap_pos[0], env.mocap_quat[0]
+    d.qpos[2] = 5.0
+    _gmj.mj_forward(m, d)
+    pts = env.obstacles_xy()[0][rng.integers(0, len(r), 200)] + rng.normal(0, 0.02, (200, 2))
+    h = env.terrain_height(np.broadcast_to(pts, (4,) + pts.shape).copy(), nearest=len(r))[0]
+    for (x, y), height in zip(pts, h):
+        ray = _gmj.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0, 0, -1.0]), None, 1, -1, np.zeros(1, np.int32))
+        assert abs(1.0 - ray - height) < 1e-9
+    assert (h > 0).sum() > 30 and h.max() <= 0.25 * 0.04 + 1e-9
+    # Up past 60 % of a whole episode's commanded path, down below 30 %, from above the top to a random level.
+    env.ep_length[:], env.asked[:], env.walked[:] = 500, 5.0, [7.0, 2.0, 5.0, 8.0]  # 10 m asked per episode
+    env._reset_rows(np.arange(4))
+    assert env.level[:3].tolist() == [1, 0, 2] and 0 <= env.level[3] < 4
+    assert not env.walked.any() and not env.asked.any()
+    level = env.level.copy()
+    env.ep_length[:], env.asked[:] = 1000, 0.5  # commands that asked for less than 1 m: no change
+    env._reset_rows(np.arange(4))
+    assert np.array_equal(env.level, level) and env.metrics() == {"clutter_level": level.mean()}
+    for _ in range(3):
+        env.step(torch.zeros(4, 12))
+    np.testing.assert_allclose(env.asked, 3 * env.dt * np.linalg.norm(env.commands[:, :2], axis=1))
+
+
 # ===================================================================== go2_deploy.py
 import functools as _dfunctools
 import json as _dj
