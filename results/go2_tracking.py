@@ -5,9 +5,9 @@
 --envs robots of a Go2 task (--task), with the randomisation table, the pushes and the observation noise
 on (as in training), hold one constant command; the deterministic policy (the exported actor mean) runs --steps
 control steps. Printed as one JSON line: the mean body-frame velocity (vx, vy, yaw rate) over all
-envs after the first 2 s, the falls (episodes ended by termination), vy for the envs below and
-above the median of --split (a GO2_RANDOMIZATION quantity), and the task's reward per step with its
-terms. A gap that is already here is a gap of training, not of transfer to another model.
+envs after the first 2 s, the falls (episodes ended by termination) and the robots that fell at least
+once, vy and those robots for the envs below and above the median of --split (a GO2_RANDOMIZATION
+quantity, as drawn for the first episode), and the task's reward per step with its terms. A gap that is already here is a gap of training, not of transfer to another model.
 
 --shown-cmd shows the policy another command than the one the reward scores, e.g. 0 0 0 to see what
 standing still earns under --cmd:
@@ -75,6 +75,7 @@ def main():
     cmd_cols = [f * envs.GO2_FRAME_DIM + start + i for f in range(env.history) for i in range(3)]
     shown_obs = torch.as_tensor(np.tile(np.multiply(shown, envs.GO2_OBS_SCALES["command"]), env.history))
     obs, vel, falls, reward, terms = env.reset(), [], 0, [], []
+    split_by, fell = env.params[a.split].copy(), np.zeros(a.envs, bool)  # the first episode's draw; a fall redraws it
     with torch.no_grad():
         for t in range(a.steps):
             env.commands[:] = a.cmd  # the command the reward scores from this step on
@@ -82,17 +83,20 @@ def main():
             action = policy(obs)
             obs, r, terminated, _, info = env.step(action + a.action_noise * torch.randn(action.shape, generator=gen))
             falls += int(terminated.sum())
+            fell |= terminated.numpy()
             if t >= 100:
                 vel.append(np.concatenate([env.base_lin_vel[:, :2], env.base_ang_vel[:, 2:]], 1))
                 reward.append(float(r.mean()))
                 terms.append(info["reward_terms"])
     vel = np.mean(vel, 0)
     terms = {k: round(float(np.mean([d[k] for d in terms])), 5) for k in terms[0]}
-    low = env.params[a.split] < np.median(env.params[a.split])
+    low = split_by < np.median(split_by)
     split_vy = lambda rows: round(float(vel[rows, 1].mean()), 3) if rows.any() and not rows.all() else None  # None: no spread
     print(json.dumps({"task": a.task, "cmd": list(a.cmd), "shown_cmd": list(shown), "action_noise": a.action_noise,
                       "vel": vel.mean(0).round(3).tolist(), "falls": falls, "envs": a.envs,
-                      "split": a.split, f"vy_low_{a.split}": split_vy(low), f"vy_high_{a.split}": split_vy(~low),
+                      "robots_fell": int(fell.sum()), "split": a.split, f"vy_low_{a.split}": split_vy(low),
+                      f"vy_high_{a.split}": split_vy(~low), f"fell_low_{a.split}": int(fell[low].sum()),
+                      f"fell_high_{a.split}": int(fell[~low].sum()),
                       "reward_per_step": round(float(np.mean(reward)), 5),
                       "reward_terms": {k: v for k, v in terms.items() if v}}))
 
