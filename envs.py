@@ -368,6 +368,17 @@ class MujocoVecEnv:
     def export_metadata(self):
         return {}
 
+    _curriculum = ()  # names of the per-env arrays a curriculum keeps (its levels)
+
+    def curriculum_state(self):
+        """A curriculum's per-env state, kept in a run's checkpoint so that a resumed run goes on from it."""
+        return {k: torch.as_tensor(getattr(self, k)).clone() for k in self._curriculum}
+
+    def load_curriculum_state(self, state):
+        for k in self._curriculum:
+            if k in state and tuple(state[k].shape) == getattr(self, k).shape:
+                getattr(self, k)[:] = state[k].numpy()
+
     # ------------------------------------------------------------------ physics
     def physics_step(self, action):
         """Advance every env by one control step; returns the ids of envs MuJoCo raised an error in."""
@@ -743,6 +754,12 @@ class GymnasiumVecEnv:
 
     def export_metadata(self):
         return {}
+
+    def curriculum_state(self):
+        return {}
+
+    def load_curriculum_state(self, state):
+        pass
 
     def close(self):
         if not self.envs.closed:
@@ -1423,6 +1440,7 @@ class Go2Stairs(Go2):
     xml = os.path.join(GO2_ASSETS, "scene_stairs.xml")
     heading_command = True  # as legged_gym on rough terrain: a yaw-rate command walks circles inside the pit
     init_max_level = 3
+    _curriculum = ("level",)
     height_map_res = 0.02
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
@@ -1514,6 +1532,7 @@ class Go2Clutter(Go2):
     clutter_radius, clutter_clear = 2.5, 1.0  # m; 24 obstacles on the 2.5 m disk: ~1.2 per m^2
     clutter_levels, init_max_level = 1, 3
     positive_options = Go2.positive_options + ("clutter_levels",)
+    _curriculum = ("level",)
 
     def load_model(self):
         spec = mujoco.MjSpec.from_file(self.xml)

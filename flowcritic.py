@@ -786,6 +786,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
         torch.set_rng_state(ckpt["torch_rng"])
         global_step, iteration, wall_before = ckpt["global_step"], ckpt["iteration"], ckpt["wall_s"]
         history, eval_history = [tuple(h) for h in ckpt["history"]], [tuple(h) for h in ckpt["eval_history"]]
+        env.load_curriculum_state(ckpt.get("env_curriculum", {}))  # e.g. Go2Stairs' terrain levels
     if max_iterations is not None:
         num_iterations = min(num_iterations, iteration + max_iterations)
 
@@ -822,7 +823,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
             "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
             "reward_scaler": scaler.state_dict(), "torch_rng": torch.get_rng_state(), "args": asdict(args),
             "global_step": global_step, "iteration": iteration, "history": history, "eval_history": eval_history,
-            "wall_s": wall_before + time.time() - start_time,
+            "wall_s": wall_before + time.time() - start_time, "env_curriculum": env.curriculum_state(),
         })
         meta = {"format": "flowcritic-policy/1", "env": args.env, "critic": args.critic, "obs_dim": obs_dim,
                 "act_dim": act_dim, "action_low": act_low.tolist(), "action_high": act_high.tolist(),

@@ -255,7 +255,7 @@ def test_corrupt_resume_file_is_refused(tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     p = _run("--resume", str(bad), timeout=60)
-    assert p.returncode != 0 and "Traceback" not in p.stderr and "cannot read checkpoint" in p.stderr
+    assert p.returncode != 0 and "Traceback" not in p.stderr and "is not a checkpoint written by flowcritic.py" in p.stderr
 
 
 SMALL = ["--num-envs", "16", "--num-steps", "8", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32",
@@ -364,6 +364,21 @@ def test_preset_is_read_in_either_spelling(argv):
     args, table1 = fc.parse_args([*argv, "--env", "Hopper"]), fc.Args()  # the paper preset is Args' defaults
     assert args.preset == "paper" and all(getattr(args, k) == getattr(table1, k) for k in fc.PRESETS["cpu"])
     assert fc.parse_args(["--preset=paper", "--num-envs", "8"]).num_envs == 8  # explicit flags still win
+
+
+def test_resume_keeps_the_curriculum_levels(tmp_path):
+    go2 = ["--env", "Go2Clutter", "--env-kwargs", '{"clutter_levels": 10}', "--num-envs", "4", "--num-steps", "8",
+           "--num-minibatches", "2", "--update-epochs", "1", "--actor-hidden", "16", "--critic-hidden", "16",
+           "--eval-every", "0", "--threads", "1", "--run-dir", str(tmp_path)]
+    assert _run(*go2, "--total-timesteps", "32").returncode == 0
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert ckpt["env_curriculum"]["level"].tolist() and ckpt["env_curriculum"]["level"].max() <= 3  # init levels
+    ckpt["env_curriculum"]["level"][:] = 9
+    torch.save(ckpt, tmp_path / "checkpoint.pt")
+    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "64")
+    assert p.returncode == 0, p.stderr[-2000:]
+    levels = [float(l.split("clutter_level ")[1].split()[0]) for l in p.stdout.splitlines() if l.startswith("iter")]
+    assert levels and levels[0] > 8  # where the run left off (a fall moves one env down one level)
 
 
 def test_resuming_a_finished_run_rewrites_nothing(tmp_path):
