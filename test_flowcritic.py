@@ -255,7 +255,8 @@ def test_corrupt_resume_file_is_refused(tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     p = _run("--resume", str(bad), timeout=60)
-    assert p.returncode != 0 and "Traceback" not in p.stderr and "is not a checkpoint written by flowcritic.py" in p.stderr
+    assert p.returncode != 0 and "Traceback" not in p.stderr
+    assert "is not a checkpoint written by flowcritic.py" in p.stderr
 
 
 SMALL = ["--num-envs", "16", "--num-steps", "8", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32",

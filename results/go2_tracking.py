@@ -7,7 +7,8 @@ on (as in training), hold one constant command; the deterministic policy (the ex
 control steps. Printed as one JSON line: the mean body-frame velocity (vx, vy, yaw rate) over all
 envs after the first 2 s, the falls (episodes ended by termination) and the robots that fell at least
 once, vy and those robots for the envs below and above the median of --split (a GO2_RANDOMIZATION
-quantity, as drawn for the first episode), and the task's reward per step with its terms. A gap that is already here is a gap of training, not of transfer to another model.
+quantity, as drawn for the first episode), and the task's reward per step with its terms. A gap that is
+already here is a gap of training, not of transfer to another model.
 
 --shown-cmd shows the policy another command than the one the reward scores, e.g. 0 0 0 to see what
 standing still earns under --cmd:
