@@ -921,10 +921,12 @@ def main():
     args = p.parse_args()
     if args.steps < args.rounds:
         p.error(f"--steps {args.steps} is less than --rounds {args.rounds} (each round times steps / rounds)")
-    if args.bench:
-        bench(args.env, args.num_envs, args.steps, args.gym_envs, args.threads, args.rounds)
-    else:
+    if not args.bench:
+        if len(sys.argv) > 1:
+            p.error("the options set up --bench, the only thing this command runs; add --bench")
         p.print_help()
+    else:
+        bench(args.env, args.num_envs, args.steps, args.gym_envs, args.threads, args.rounds)
 
 
 # ---------------------------------------------------------------- Go2 locomotion

@@ -96,8 +96,8 @@ class Args:
     duration: float | None = None
     """seconds of simulated time; default: the script's length, or 20 s with --cmd"""
     clamp_targets: bool = False
-    """clamp joint targets to the MJCF joint ranges; the default follows the policy's metadata
-    (clamp_targets_to_joint_range): training applies the PD to the unclamped target, and a clamp the
+    """clamp joint targets to the MJCF joint ranges (always, if the policy's metadata sets
+    clamp_targets_to_joint_range): training applies the PD to the unclamped target, and a clamp the
     policy never saw weakens the hip torque it uses near the abduction limits (halving lateral speed)"""
     realtime: bool = False
     """pace the loop to the wall clock and count overruns (always on with --viewer)"""
@@ -151,6 +151,8 @@ def parse_args(argv=None):
             "Error parsing ")
         if message.startswith("--cmd: no type matching"):  # tyro names the tuple type, not what to type
             message = "--cmd takes three numbers: VX VY WZ (m/s, m/s, rad/s)"
+        elif message.startswith("--duration: no type matching"):
+            message = "--duration takes a number of seconds"
         raise DeployError(message)
     sys.stderr.write(err.getvalue())
     return args
@@ -158,16 +160,21 @@ def parse_args(argv=None):
 
 def check_args(args):
     """The command line against its meaning, before anything is loaded, opened or written."""
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise DeployError(f"--duration must be a positive, finite number of seconds, got {args.duration}")
+    if args.duration is not None and not 0 < args.duration <= 3600:
+        raise DeployError(f"--duration must be in (0, 3600] seconds, got {args.duration}")
     if args.cmd is not None and not all(map(math.isfinite, args.cmd)):
         raise DeployError(f"--cmd must be three finite numbers (vx vy wz), got {' '.join(map(str, args.cmd))}")
-    if args.physics_hz < 1:
-        raise DeployError(f"--physics-hz must be a positive rate, got {args.physics_hz}")
+    if not 1 <= args.physics_hz <= 20000:
+        raise DeployError(f"--physics-hz must be a rate in [1, 20000] Hz, got {args.physics_hz}")
     if not (math.isfinite(args.rise) and 0 < args.rise <= 0.3):
         raise DeployError(f"--rise must be a step height in (0, 0.3] m, got {args.rise}")
-    if args.seed < 0 or args.trials < 1:
-        raise DeployError(f"--seed must be >= 0 and --trials >= 1, got {args.seed} and {args.trials}")
+    if not 0 <= args.seed < 2**31 or not 1 <= args.trials <= 10000:
+        raise DeployError(f"--seed must be in [0, 2^31) and --trials in [1, 10000], got {args.seed} and {args.trials}")
+    if args.terrain != "stairs" and args.rise != Args.rise:
+        raise DeployError(f"--rise is the stairs' step height; add --terrain stairs (got --terrain {args.terrain})")
+    if args.terrain == "flat" and (args.seed != Args.seed or args.trials > 1):
+        raise DeployError("--seed and --trials draw clutter layouts and stairs distances: flat ground has none "
+                          "(the run is deterministic); add --terrain clutter or stairs")
     if args.variant is not None:
         variant_edits(args.variant)
     if args.variants and args.variant is not None:

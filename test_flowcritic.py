@@ -1705,7 +1705,9 @@ def test_toy_quick_run_reports_what_it_computes_and_shows_the_known_structure(tm
     result = json.loads(proc.stdout.strip().splitlines()[-1])
 
     # The same run in-process (same seeds, one thread, so the same numbers), every estimator per state.
-    args = toy.check_args(toy.Args(quick=True, out=str(tmp_path / "unused")))
+    args = toy.parse_args(["--quick", "--out", str(tmp_path / "unused")])
+    assert (args.seeds, args.grid) == (2, 21)
+    assert toy.parse_args(["--quick", "--seeds", "3", "--out", str(tmp_path / "unused")]).seeds == 3  # given flags win
     _, grid = toy.eval_grid(args.grid)
     masks, truth = toy.regions(grid), toy.v_star(grid)
     threads = torch.get_num_threads()
@@ -1781,7 +1783,10 @@ BAD_CLI = [
     ("go2_deploy.py", ["--terrain", "mud"]),
     ("go2_deploy.py", ["--terrain", "stairs", "--rise", "0"]),
     ("go2_deploy.py", ["--rise", "nan"]),
-    ("go2_deploy.py", ["--trials", "0"]),
+    ("go2_deploy.py", ["--terrain", "clutter", "--trials", "0"]),
+    ("go2_deploy.py", ["--trials", "2"]),  # flat ground: two identical runs
+    ("go2_deploy.py", ["--rise", "0.15"]),  # not on stairs
+    ("go2_deploy.py", ["--physics-hz", "1000000000"]),
     ("go2_deploy.py", ["--seed", "-1"]),
     ("go2_deploy.py", ["--variant", "no_such_robot"]),
     ("go2_deploy.py", ["--variants", "--variant", "menagerie"]),
@@ -1797,6 +1802,8 @@ BAD_CLI = [
     ("toy.py", ["--trunc-m", "10"]),
     ("toy.py", ["--learning-rate", "nan"]),
     ("toy.py", ["--grid", "4"]),  # no grid state in the noisy disc
+    ("toy.py", ["--grid", "100000"]),  # 10^10 states
+    ("toy.py", ["--threads", "100000"]),
     ("toy.py", ["--quick", "--out", "{tmp}"]),  # holds toy.png
     ("toy.py", ["--out", "{inputs}/notes.txt/figures"]),
     ("toy.py", ["--steps", "many"]),

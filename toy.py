@@ -5,7 +5,7 @@ States s ~ U([-3, 3]^2), one step, return = reward; rewards inside |s| <= 1 carr
 from [-2, 2]^2: an MSE regression, and a velocity field trained with flow matching whose value is
 the truncated mean of n ODE samples, with the CoV from the same samples.
 
-    python toy.py --out assets --overwrite   # 3 seeds (~1.5-2 min on 2 cores): toy.png, table, last line JSON
+    python toy.py --out assets --overwrite   # 3 seeds (2-5 min on one core): toy.png, table, last line JSON
     python toy.py --quick --out /tmp         # ~5 s, a small MLP that still shows the effect; what the test runs
 
 Single step, so the flow target z_hat is the sampled reward itself: nothing is bootstrapped and
@@ -64,7 +64,7 @@ class Args:
     """replace an existing toy.png in --out"""
     quick: bool = False
     """seconds-long run (what the test runs): 2 seeds, MLP 64x64, 1000 steps at lr 3e-3, 4096 pairs, 21x21 grid
-    (for the settings left at their defaults)"""
+    (flags given beside it override these)"""
     threads: int = 1
     """torch CPU threads (one is fastest for these small matmuls on a shared CPU)"""
     seed_offset: int = 0
@@ -107,15 +107,21 @@ def eval_grid(points):
     return xs, torch.tensor(np.stack([gx.ravel(), gy.ravel()], -1), dtype=torch.float32)
 
 
+def parse_args(argv):
+    """Command line -> Args: --quick is a preset (QUICK), and flags given beside it override it."""
+    quick = False
+    for flag in argv:  # the last one wins, as in tyro
+        quick = True if flag == "--quick" else False if flag == "--no-quick" else quick
+    return check_args(cli(Args, argv, replace(Args(), quick=True, **QUICK) if quick else Args()))
+
+
 def check_args(args):
-    """args with --quick applied (to the settings left at their defaults), each value checked against its
-    meaning before any training (ValueError)."""
-    if args.quick:
-        args = replace(args, **{k: v for k, v in QUICK.items() if getattr(args, k) == getattr(Args(), k)})
-    for name, low in (("seeds", 1), ("n_samples", 2), ("n_data", 1), ("steps", 1), ("batch_size", 1),
-                      ("ode_steps", 1), ("grid", 2), ("threads", 1), ("seed_offset", 0)):
-        if getattr(args, name) < low:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    """args, each value checked against its meaning before any training (ValueError)."""
+    for name, low, high in (("seeds", 1, 1000), ("n_samples", 2, 10**4), ("n_data", 1, 10**7), ("steps", 1, 10**7),
+                            ("batch_size", 1, 10**6), ("ode_steps", 1, 1000), ("grid", 2, 301),
+                            ("threads", 1, os.cpu_count() or 1), ("seed_offset", 0, 2**31 - 1000)):
+        if not low <= getattr(args, name) <= high:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [{low}, {high}], got {getattr(args, name)}")
     if not 0 <= args.trunc_m < args.n_samples:
         raise ValueError(f"--trunc-m must be in [0, n_samples), got {args.trunc_m} with n_samples {args.n_samples}")
     if not args.hidden or min(args.hidden) < 1:
@@ -290,7 +296,7 @@ def main(args: Args):
 
 if __name__ == "__main__":
     try:
-        cli_args = check_args(cli(Args, sys.argv[1:], Args()))
+        cli_args = parse_args(sys.argv[1:])
     except ValueError as e:
         sys.exit(f"error: {e}")
     main(cli_args)

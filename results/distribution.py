@@ -7,7 +7,8 @@ envs at once, the same (stochastic) policy is rolled out to get Monte-Carlo disc
 the critic's units (rewards divided by the run's reward scale), over `--horizon` steps with the
 critic's value bootstrapping the rest (gamma^horizon of it) and no time limit. They are compared with
 `--samples` samples of the velocity field per state: std ratio, W1, calibration of the quantiles
-(PIT), and the CoV that the weights of Eq. 26 see (n = 10, as in training).
+(PIT), and the CoV that the weights of Eq. 26 see (n = 10, as in training). Existing outputs are kept
+unless --overwrite.
 """
 import argparse
 import json
@@ -30,11 +31,15 @@ def main():
     p.add_argument("--rollouts", type=int, default=32, help="Monte-Carlo rollouts per state")
     p.add_argument("--horizon", type=int, default=500, help="rollout steps (gamma^horizon of the return is bootstrapped)")
     p.add_argument("--samples", type=int, default=1000, help="critic samples per state")
-    p.add_argument("--out", default=os.path.join(ROOT, "results"), help="folder for distribution_{env}.png / .json")
+    p.add_argument("--out", default=os.path.join(ROOT, "results"),
+                   help="folder for distribution_{env}.png / .json (default: the repository's results/)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing distribution_{env}.png / .json")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
     if min(a.states, a.rollouts, a.horizon, a.samples) < 2:
         sys.exit("error: --states, --rollouts, --horizon and --samples must be >= 2")
+    if not 0 <= a.seed < 2**31:
+        sys.exit(f"error: --seed must be in [0, 2^31), got {a.seed}")
     if not os.path.isdir(a.out) or not os.access(a.out, os.W_OK):
         sys.exit(f"error: --out {a.out} is not a writable folder")
     try:
@@ -45,6 +50,10 @@ def main():
                       if k in fc.Args.__dataclass_fields__})
     if args.critic != "flow" or args.env not in envs.TASKS or args.env.startswith("Go2"):
         sys.exit(f"error: {a.ckpt} is a {args.critic} run on {args.env}; this needs a flow run on a Gymnasium MuJoCo task")
+    outputs = [os.path.join(a.out, f"distribution_{args.env}.{ext}") for ext in ("png", "json")]
+    if not a.overwrite and any(os.path.exists(f) for f in outputs):
+        sys.exit(f"error: {' / '.join(f for f in outputs if os.path.exists(f))} exists; pass --overwrite to replace it, "
+                 "or choose another --out")
     torch.manual_seed(a.seed)
     torch.set_num_threads(1)
 
@@ -147,8 +156,8 @@ def main():
     fig.suptitle(f"{args.env}, FlowCritic at {ckpt['global_step']:,} steps: {a.states} states, "
                  f"{a.rollouts} rollouts each, {a.samples} critic samples", fontsize=10)
     fig.tight_layout()
-    fig.savefig(os.path.join(a.out, f"distribution_{args.env}.png"), dpi=110)
-    with open(os.path.join(a.out, f"distribution_{args.env}.json"), "w") as f:
+    fig.savefig(outputs[0], dpi=110)
+    with open(outputs[1], "w") as f:
         json.dump(res, f, indent=1)
 
 

@@ -31,7 +31,8 @@ import envs  # noqa: E402
 def main():
     p = envs.OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default=os.path.join(ROOT, "assets/go2/policy.pt"), help="exported Go2 policy")
-    p.add_argument("--cmd", type=float, nargs=3, default=(0.0, 0.4, 0.0), metavar=("VX", "VY", "WZ"))
+    p.add_argument("--cmd", type=float, nargs=3, default=(0.0, 0.4, 0.0), metavar=("VX", "VY", "WZ"),
+                   help="the constant command the robots get, m/s, m/s, rad/s (default: 0 0.4 0)")
     p.add_argument("--shown-cmd", type=float, nargs=3, metavar=("VX", "VY", "WZ"),
                    help="the command in the policy's observation (default: --cmd)")
     p.add_argument("--task", default="Go2", choices=("Go2", "Go2Clutter"))
@@ -39,15 +40,20 @@ def main():
                    help="std of Gaussian noise added to every action, as the stochastic policy of training samples it")
     p.add_argument("--env-kwargs", default="{}", help="task options as JSON, as flowcritic.py takes them "
                    "(e.g. reward settings: the velocities do not depend on them, the reward does)")
-    p.add_argument("--envs", type=int, default=64)
-    p.add_argument("--steps", type=int, default=400, help="control steps (50 per second)")
-    p.add_argument("--split", default="joint_damping", help="a GO2_RANDOMIZATION quantity")
+    p.add_argument("--envs", type=int, default=64, help="robots (default: 64)")
+    p.add_argument("--steps", type=int, default=400, help="control steps, 50 per second (default: 400)")
+    p.add_argument("--split", default="joint_damping", help="a GO2_RANDOMIZATION quantity (default: joint_damping)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
     if a.envs < 2 or a.steps <= 100:
         sys.exit("error: --envs must be >= 2 and --steps > 100 (the first 2 s are not counted)")
-    if not 0 <= a.action_noise < float("inf"):
-        sys.exit(f"error: --action-noise must be a finite std >= 0, got {a.action_noise}")
+    if not 0 <= a.seed < 2**31:
+        sys.exit(f"error: --seed must be in [0, 2^31), got {a.seed}")
+    if not 0 <= a.action_noise <= 10:
+        sys.exit(f"error: --action-noise must be a std in [0, 10] (actions are ~1), got {a.action_noise}")
+    for name in ("cmd", "shown_cmd"):
+        if getattr(a, name) is not None and not all(abs(c) <= 10 for c in getattr(a, name)):
+            sys.exit(f"error: --{name.replace('_', '-')} needs three numbers within +-10, got {getattr(a, name)}")
     if a.split not in envs.GO2_RANDOMIZATION:
         sys.exit(f"error: --split {a.split!r} is not one of {', '.join(envs.GO2_RANDOMIZATION)}")
     try:
@@ -55,6 +61,10 @@ def main():
         assert isinstance(kwargs, dict)
     except (ValueError, AssertionError):
         sys.exit(f"error: --env-kwargs must be a JSON object, got {a.env_kwargs!r}")
+    fixed = {"history": "the policy's obs_history", "command_resample_steps": "a constant --cmd",
+             "max_episode_steps": "no time limit"}
+    if set(kwargs) & set(fixed):
+        sys.exit("error: --env-kwargs: " + ", ".join(f"{k} is set here ({fixed[k]})" for k in kwargs if k in fixed))
     extra = {"metadata.json": ""}
     try:
         policy = torch.jit.load(a.policy, map_location="cpu", _extra_files=extra)
