@@ -1560,7 +1560,8 @@ def _deploy_args(tmp_path, **kw):
 def test_deploy_terrains_build_and_step(tmp_path):
     flat = _dmj.MjModel.from_xml_path(str(_DROOT / "assets/go2/scene.xml"))
     for terrain, extra in (("clutter", None), ("stairs", 6)):
-        args = _deploy_args(tmp_path, terrain=terrain, rise=0.12, cmd=(0.5, 0.0, 0.0), duration=0.5)
+        rise = {"rise": 0.12} if terrain == "stairs" else {}  # --rise is refused off the stairs
+        args = _deploy_args(tmp_path, terrain=terrain, cmd=(0.5, 0.0, 0.0), duration=0.5, **rise)
         model, step_under = go2_deploy.build_scene(args, seed=1)
         added = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0][1:]  # after the floor
         if terrain == "clutter":  # the training task's obstacles: same kinds, sizes and density
