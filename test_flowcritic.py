@@ -1838,6 +1838,8 @@ BAD_CLI = [
     ("results/grid.py", ["--tasks", "Nope"]),
     ("results/grid.py", ["--jobs", "two"]),
     ("results/go2_tracking.py", ["--cmd", "0.5", "0"]),
+    ("results/go2_tracking.py", ["--cmd", "nan", "0", "0"]),
+    ("results/go2_tracking.py", ["--env-kwargs", '{"history": 3}']),  # the policy's own history is used
     ("results/distribution.py", ["--ckpt", "{inputs}/garbage.pt"]),
 ]
 
@@ -1870,3 +1872,24 @@ def test_bad_cli_input_is_refused(program, argv, tmp_path, _bad_inputs):
     assert len(p.stderr.splitlines()) == 1 and p.stderr.startswith("error: "), p.stderr
     assert "Traceback" not in p.stderr and p.stdout == "", p.stdout
     assert (_snapshot(tmp_path, _bad_inputs), {p: p.stat().st_mtime_ns for p in assets.rglob("*")}) == before
+
+
+def test_distribution_script_runs_and_keeps_its_outputs(tmp_path):
+    """results/distribution.py end to end on a tiny flow run: one JSON line with the comparison, the figure
+    and JSON written; a second run into the same folder is refused (one line) and leaves both untouched."""
+    import json
+
+    run = tmp_path / "run"
+    assert _run(*TINY, "--total-timesteps", "256", "--run-dir", str(run)).returncode == 0
+    cmd = [_sys.executable, _os.path.join(ROOT, "results", "distribution.py"), "--ckpt", str(run / "checkpoint.pt"),
+           "--states", "4", "--rollouts", "2", "--horizon", "8", "--samples", "16", "--out", str(tmp_path)]
+    p = _sp.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, env={**_os.environ, "MPLBACKEND": "Agg"})
+    assert p.returncode == 0, p.stderr[-2000:]
+    outputs = [tmp_path / f"distribution_Hopper.{ext}" for ext in ("png", "json")]
+    printed, saved = json.loads(p.stdout.strip().splitlines()[-1]), json.loads(outputs[1].read_text())
+    assert printed.keys() == saved.keys() and (saved["env"], saved["states"], saved["samples"]) == ("Hopper", 4, 16)
+    assert outputs[0].stat().st_size > 10_000
+    before = [f.read_bytes() for f in outputs]
+    again = _sp.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert again.returncode == 1 and again.stderr.startswith("error: ") and len(again.stderr.splitlines()) == 1
+    assert "--overwrite" in again.stderr and [f.read_bytes() for f in outputs] == before
