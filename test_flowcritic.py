@@ -1767,6 +1767,7 @@ BAD_CLI = [
     ("envs.py", ["--bench", "--num-envs", "0"]),
     ("envs.py", ["--bench", "--env", "Pusher-v5"]),  # the benchmark needs a built-in task
     ("envs.py", ["--bench", "--steps", "2", "--rounds", "3"]),
+    ("envs.py", ["--num-envs", "8"]),  # options without --bench, which is all the command runs
     ("envs.py", ["--bench", "--threads", "two"]),
     ("go2_deploy.py", ["--duration", "nan"]),
     ("go2_deploy.py", ["--duration", "0.001"]),  # shorter than one 20 ms control period
