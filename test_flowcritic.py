@@ -756,6 +756,13 @@ def test_results_table_from_a_synthetic_csv():
     assert ant.split("|")[4].strip() == "3 (1)"
     d, lo, hi = grid.bootstrap_diff([10, 11, 12], [1, 2, 3])
     assert d == 9 and 7 <= lo <= 9 <= hi <= 11
+    vs = grid.versus(rows).splitlines()  # FlowCritic - PPO, PPO_AVC, PPO_CVE, PPO_QD
+    hopper, ant = next(l for l in vs if l.startswith("| Hopper")), next(l for l in vs if l.startswith("| Ant"))
+    cells = [c.strip() for c in hopper.split("|")[2:6]]
+    assert cells[0].startswith("+9 [") and cells[0].endswith("wins") and cells[1:3] == ["–", "–"]
+    assert cells[3].startswith("+6 [") and cells[3].endswith("wins")  # flow 10-12 vs qd 5-6
+    assert "tie" in ant.split("|")[2] and ant.split("|")[3].strip() == "–"  # one avc seed: no interval
+    assert not any(l.startswith("| Humanoid") for l in vs)
 
 
 def test_grid_report_into_another_folder_leaves_the_readme_alone(tmp_path):

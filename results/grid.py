@@ -36,6 +36,7 @@ VARIANTS = {
 # HalfCheetah: where the first seeds showed the largest gap between FlowCritic and PPO
 ABLATION_TASK = "HalfCheetah"
 ABLATIONS = ("no_vclip", "no_truncation", "no_cov_weight")
+NAMES = {"flow": "FlowCritic", "mse": "PPO", "avc": "PPO_AVC", "cve": "PPO_CVE", "qd": "PPO_QD"}
 
 
 PARTS = ("main", "baselines", "ablations", "table1")
@@ -180,8 +181,7 @@ def table(rows, tasks=TASKS, critics=("flow", "mse", "avc", "cve", "qd")):
     for r in rows:
         if r["variant"] == "cpu" and r["eval_return"] not in ("", "None"):
             res.setdefault((r["env"], r["critic"]), []).append(float(r["eval_return"]))
-    lines = ["| task | " + " | ".join({"flow": "FlowCritic", "mse": "PPO", "avc": "PPO_AVC", "cve": "PPO_CVE",
-                                      "qd": "PPO_QD"}[c] for c in critics) + " | FlowCritic − PPO (95 % CI) |",
+    lines = ["| task | " + " | ".join(NAMES[c] for c in critics) + " | FlowCritic − PPO (95 % CI) |",
              "|---" * (len(critics) + 2) + "|"]
     for t in tasks:
         means = {c: np.mean(res[(t, c)]) for c in critics if (t, c) in res}
@@ -196,13 +196,31 @@ def table(rows, tasks=TASKS, critics=("flow", "mse", "avc", "cve", "qd")):
                 continue
             cell = f"{np.mean(v):.0f} ± {np.std(v):.0f} ({len(v)})" if len(v) > 1 else f"{v[0]:.0f} (1)"  # no std of 1
             cells.append(f"**{cell}**" if c == best and len(means) > 1 else cell)
-        if len(res.get((t, "flow"), [])) >= 2 and len(res.get((t, "mse"), [])) >= 2:
-            d, lo, hi = bootstrap_diff(res[(t, "flow")], res[(t, "mse")])
-            verdict = "wins" if lo > 0 else "loses" if hi < 0 else "tie"
-            cells.append(f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}]: {verdict}")
-        else:
-            cells.append("–")
+        cells.append(diff_cell(res.get((t, "flow")), res.get((t, "mse"))))
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def diff_cell(a, b):
+    """'mean(a) - mean(b) [95 % CI]: verdict', or '–' with fewer than 2 seeds on either side."""
+    if not a or not b or len(a) < 2 or len(b) < 2:
+        return "–"
+    d, lo, hi = bootstrap_diff(a, b)
+    return f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}]: {'wins' if lo > 0 else 'loses' if hi < 0 else 'tie'}"
+
+
+def versus(rows, tasks=TASKS, baselines=("mse", "avc", "cve", "qd")):
+    """FlowCritic - each baseline per task, with the 95 % bootstrap interval and its verdict (the paper's
+    claim is that FlowCritic beats every one of them on every task)."""
+    res = {}
+    for r in rows:
+        if r["variant"] == "cpu" and r["eval_return"] not in ("", "None"):
+            res.setdefault((r["env"], r["critic"]), []).append(float(r["eval_return"]))
+    lines = ["| task | " + " | ".join(f"FlowCritic − {NAMES[c]}" for c in baselines) + " |",
+             "|---" * (len(baselines) + 1) + "|"]
+    for t in tasks:
+        if (t, "flow") in res:
+            lines.append(f"| {t} | " + " | ".join(diff_cell(res[(t, "flow")], res.get((t, c))) for c in baselines) + " |")
     return "\n".join(lines)
 
 
@@ -216,9 +234,8 @@ def plot_curves(curves, path, tasks=TASKS):
     if not tasks:
         return False
     fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.2), squeeze=False)
-    names = {"flow": "FlowCritic", "mse": "PPO", "avc": "PPO_AVC", "cve": "PPO_CVE", "qd": "PPO_QD"}
     for ax, t in zip(axes[0], tasks):
-        for c in names:
+        for c in NAMES:
             by_seed = {}
             for r in curves:
                 if r["env"] == t and r["critic"] == c and r["variant"] == "cpu":
@@ -228,7 +245,7 @@ def plot_curves(curves, path, tasks=TASKS):
             steps = sorted(set.intersection(*(set(v) for v in by_seed.values())))
             y = np.array([[v[s] for s in steps] for v in by_seed.values()])
             x = np.array(steps) / 1e6
-            ax.plot(x, y.mean(0), label=f"{names[c]} ({len(by_seed)})", lw=1.5 if c == "flow" else 1)
+            ax.plot(x, y.mean(0), label=f"{NAMES[c]} ({len(by_seed)})", lw=1.5 if c == "flow" else 1)
             ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.2)
         ax.set_title(t)
         ax.set_xlabel("env steps (M)")
@@ -271,7 +288,8 @@ def plot_ablations(rows, path, task=ABLATION_TASK):
 
 def report(out, readme):
     rows, curves = read_csv(os.path.join(out, "runs.csv")), read_csv(os.path.join(out, "curves.csv"))
-    md = table(rows)
+    md = table(rows) + ("\n\nFlowCritic against each baseline, mean difference and 95 % bootstrap interval "
+                        "(resampling seeds):\n\n" + versus(rows))
     plot_curves(curves, os.path.join(out, "curves.png"))
     plot_ablations(rows, os.path.join(out, "ablations.png"))
     t1 = [r for r in rows if r["variant"] == "table1"]
