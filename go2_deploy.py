@@ -662,6 +662,7 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
     past = None  # the policy's previous observation frames, newest first (metadata obs_history - 1 of them)
     fall, fall_tick, steps_climbed = None, None, 0
     log_tick, log_vel = [], []
+    torque_peak, torque_at_limit, torque_steps = 0.0, 0, 0  # |PD torque| / limit before the clip, until a fall
     inference_ms, tick_ms, overruns = [], [], 0
     if realtime:
         lock_memory()
@@ -709,6 +710,10 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
                     log_vel.append(robot.base_velocity(data))
                 if fall is None:  # a variant's latency: the previous target acts for the first `delay` substeps
                     tau = strength * (kp * ((q_target_prev if sub < delay else q_target) - q) - kd * qdot)
+                    if tick * control_dt >= TRANSIENT_S:  # after the start-up transient
+                        ratio = float(np.max(np.abs(tau) / robot.torque_limits))
+                        torque_peak, torque_at_limit, torque_steps = (max(torque_peak, ratio),
+                                                                      torque_at_limit + (ratio >= 1), torque_steps + 1)
                 else:  # damping mode
                     tau = -DAMPING_KD * qdot
                 robot.set_torques(data, np.clip(tau, -robot.torque_limits, robot.torque_limits))
@@ -747,6 +752,9 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
     say(f"fall: {'no' if fall is None else f'yes at {fall_tick * control_dt:.2f} s, {fall}; then damping mode'}")
     if step_under:
         say(f"stairs: climbed {steps_climbed} of {STAIRS_STEPS} steps of {args.rise:g} m")
+    if torque_steps:
+        say(f"torques after the first {TRANSIENT_S:g} s: peak {torque_peak:.2f} of the limit (before the clip); at the limit in "
+            f"{torque_at_limit / torque_steps:.1%} of physics steps")
     if inference_ms:
         say(f"policy inference: p50 {p50:.3f} ms, p99 {p99:.3f} ms over {len(inference_ms)} calls")
     say(f"simulated {data.time:.2f} s in {time.perf_counter() - t_start:.2f} s wall"
@@ -755,7 +763,9 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
     result = {"fell": fall is not None, "sim_s": round(float(data.time), 4), "terrain": args.terrain,
               "segments": [{k: r[k] for k in ("cmd", "vel", "abs_err")} for r in rows],
               "inference_ms_p50": None if p50 is None else round(float(p50), 4),
-              "inference_ms_p99": None if p99 is None else round(float(p99), 4), "overruns": overruns}
+              "inference_ms_p99": None if p99 is None else round(float(p99), 4), "overruns": overruns,
+              "torque_peak": round(torque_peak, 4),
+              "torque_at_limit": round(torque_at_limit / torque_steps, 4) if torque_steps else None}
     if step_under:
         result["steps_climbed"] = steps_climbed
     return json_safe(result)
@@ -766,16 +776,19 @@ def print_runs_table(runs, args):
     segs = max((r["segments"] for _, _, r in runs), key=len)  # a run that fell has fewer
     head = " | ".join(f"{'cmd ' + ' '.join(f'{c:g}' for c in s['cmd']):^20}" for s in segs)
     stairs = args.terrain == "stairs"
-    print(f"\n{'variant':>20} {'seed':>4} | {'fell':^4} |" + (f" {'steps':^5} |" if stairs else "") + f" {head}")
-    print(f"{'':>20} {'':>4} | {'':4} |" + (f" {'':5} |" if stairs else "")
+    print(f"\n{'variant':>20} {'seed':>4} | {'fell':^4} | {'torque':^6} |" + (f" {'steps':^5} |" if stairs else "")
+          + f" {head}")
+    print(f"{'':>20} {'':>4} | {'':4} | {'peak':^6} |" + (f" {'':5} |" if stairs else "")
           + " " + " | ".join(f"{'vx':>6} {'vy':>6} {'wz':>6}" for _ in segs))
     for name, seed, r in runs:
         errs = " | ".join(" ".join(f"{e:6.2f}" if e is not None else f"{'-':>6}" for e in s["abs_err"])
                           for s in r["segments"])
-        print(f"{name:>20} {seed:>4} | {'yes' if r['fell'] else 'no':^4} |"
+        print(f"{name:>20} {seed:>4} | {'yes' if r['fell'] else 'no':^4} | {r['torque_peak']:6.2f} |"
               + (f" {r['steps_climbed']:^5} |" if stairs else "") + f" {errs}")
     falls = sum(r["fell"] for *_, r in runs)
-    print(f"(mean |error| over each command segment after its first {TRANSIENT_S:g} s, body frame, m/s and rad/s; "
+    print(f"(torque peak: the largest |PD torque| / torque limit before the clip, after the first "
+          f"{TRANSIENT_S:g} s and until a fall, > 1 = clipped; "
+          f"mean |error| over each command segment after its first {TRANSIENT_S:g} s, body frame, m/s and rad/s; "
           f"terrain {args.terrain}" + (f", rise {args.rise:g} m" if stairs else "") + f"); falls {falls}/{len(runs)}")
     if stairs:
         climbed = [r["steps_climbed"] for *_, r in runs]

@@ -1552,7 +1552,9 @@ def test_deploy_two_second_run_emits_json(tmp_path):
     p = _dsp.run([*_DEPLOY, "--policy", policy, "--duration", "2"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     out = _dj.loads(p.stdout.strip().splitlines()[-1])
-    assert set(out) == {"fell", "sim_s", "terrain", "segments", "inference_ms_p50", "inference_ms_p99", "overruns"}
+    assert set(out) == {"fell", "sim_s", "terrain", "segments", "inference_ms_p50", "inference_ms_p99", "overruns",
+                        "torque_peak", "torque_at_limit"}
+    assert 0 < out["torque_peak"] and 0 <= out["torque_at_limit"] <= 1  # after the first second of the two
     assert out["terrain"] == "flat"
     assert not out["fell"] and abs(out["sim_s"] - 2.0) < 1e-6 and out["overruns"] == 0
     assert [s["cmd"] for s in out["segments"]] == [list(go2_deploy.DEFAULT_SCRIPT[0][0])]
