@@ -712,8 +712,9 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
                     tau = strength * (kp * ((q_target_prev if sub < delay else q_target) - q) - kd * qdot)
                     if tick * control_dt >= TRANSIENT_S:  # after the start-up transient
                         ratio = float(np.max(np.abs(tau) / robot.torque_limits))
-                        torque_peak, torque_at_limit, torque_steps = (max(torque_peak, ratio),
-                                                                      torque_at_limit + (ratio >= 1), torque_steps + 1)
+                        torque_peak = max(torque_peak, ratio)
+                        torque_at_limit += ratio >= 1
+                        torque_steps += 1
                 else:  # damping mode
                     tau = -DAMPING_KD * qdot
                 robot.set_torques(data, np.clip(tau, -robot.torque_limits, robot.torque_limits))

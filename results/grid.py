@@ -174,13 +174,19 @@ def bootstrap_diff(a, b, n=10_000, seed=0):
     return a.mean() - b.mean(), np.percentile(d, 2.5), np.percentile(d, 97.5)
 
 
-def table(rows, tasks=TASKS, critics=("flow", "mse", "avc", "cve", "qd")):
-    """Table III layout: mean +- std of eval_return over seeds (n), best mean per task in bold, and
-    flow - mse with a 95 % bootstrap interval and the verdict it supports."""
+def returns(rows):
+    """{(env, critic): [eval_return of each seed]} over the finished cpu-preset runs."""
     res = {}
     for r in rows:
         if r["variant"] == "cpu" and r["eval_return"] not in ("", "None"):
             res.setdefault((r["env"], r["critic"]), []).append(float(r["eval_return"]))
+    return res
+
+
+def table(rows, tasks=TASKS, critics=("flow", "mse", "avc", "cve", "qd")):
+    """Table III layout: mean +- std of eval_return over seeds (n), best mean per task in bold, and
+    flow - mse with a 95 % bootstrap interval and the verdict it supports."""
+    res = returns(rows)
     lines = ["| task | " + " | ".join(NAMES[c] for c in critics) + " | FlowCritic − PPO (95 % CI) |",
              "|---" * (len(critics) + 2) + "|"]
     for t in tasks:
@@ -203,7 +209,7 @@ def table(rows, tasks=TASKS, critics=("flow", "mse", "avc", "cve", "qd")):
 
 def diff_cell(a, b):
     """'mean(a) - mean(b) [95 % CI]: verdict', or '–' with fewer than 2 seeds on either side."""
-    if not a or not b or len(a) < 2 or len(b) < 2:
+    if len(a or ()) < 2 or len(b or ()) < 2:
         return "–"
     d, lo, hi = bootstrap_diff(a, b)
     return f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}]: {'wins' if lo > 0 else 'loses' if hi < 0 else 'tie'}"
@@ -212,10 +218,7 @@ def diff_cell(a, b):
 def versus(rows, tasks=TASKS, baselines=("mse", "avc", "cve", "qd")):
     """FlowCritic - each baseline per task, with the 95 % bootstrap interval and its verdict (the paper's
     claim is that FlowCritic beats every one of them on every task)."""
-    res = {}
-    for r in rows:
-        if r["variant"] == "cpu" and r["eval_return"] not in ("", "None"):
-            res.setdefault((r["env"], r["critic"]), []).append(float(r["eval_return"]))
+    res = returns(rows)
     lines = ["| task | " + " | ".join(f"FlowCritic − {NAMES[c]}" for c in baselines) + " |",
              "|---" * (len(baselines) + 1) + "|"]
     for t in tasks:
