@@ -1609,13 +1609,15 @@ class Go2Clutter(Go2):
         shape, p = xy.shape[:-1], xy.reshape(len(xy), -1, 1, 2)  # [N, P, 1, 2]
         c = self.obstacles_xy()
         k = np.argpartition(np.sum((c - self.qpos[:, None, :2]) ** 2, -1), nearest - 1, 1)[:, :nearest]
-        c, yaw = np.take_along_axis(c, k[..., None], 1)[:, None], np.take_along_axis(self.obstacle_yaw, k, 1)
+        c, yaw = np.take_along_axis(c, k[..., None], 1)[:, None], np.take_along_axis(self.obstacle_yaw, k, 1)[:, None]
         z = np.take_along_axis(self.mocap_pos[:, self.obstacle_mocap, 2], k, 1)[:, None]  # centres [N, 1, k]
-        r, half = self.obstacle_radius[k][:, None], self.obstacle_half[k][:, None, :, None]  # [N, 1, k(, 1)]
-        u = np.stack([np.cos(yaw), np.sin(yaw)], -1)[:, None]  # axis directions [N, 1, k, 2]
-        t = np.clip(np.sum((p - c) * u, -1, keepdims=True), -half, half)
-        d2 = np.sum((p - c - t * u) ** 2, -1)  # squared distance to the obstacle's axis
-        h = np.where(d2 < r**2, z + np.sqrt(np.clip(r**2 - d2, 0, None)), 0.0)
+        r, half = self.obstacle_radius[k][:, None], self.obstacle_half[k][:, None]  # [N, 1, k]
+        d = p - c  # [N, P, k, 2], then in each obstacle's frame: along its axis and across it
+        ux, uy = np.cos(yaw), np.sin(yaw)
+        along, across = d[..., 0] * ux + d[..., 1] * uy, d[..., 0] * uy - d[..., 1] * ux
+        off = along - np.clip(along, -half, half)  # beyond the axis' ends
+        gap = r**2 - off**2 - across**2  # r^2 - squared distance to the axis
+        h = np.where(gap > 0, z + np.sqrt(np.maximum(gap, 0)), 0.0)
         return np.maximum(h.max(-1), 0.0).reshape(shape)  # a sunk obstacle's edge lies below the floor
 
     def privileged(self):
