@@ -1632,6 +1632,7 @@ def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad
     out = _gjson.loads(ok.stdout.strip().splitlines()[-1])
     assert out["cmd"] == [0.5, 0, 0] and out["envs"] == 4 and len(out["vel"]) == 3 and out["action_noise"] == 0.24
     assert 0.2 < out["vel"][0] < 0.8  # the shipped policy walks forward when asked, in its own training env
+    assert 0.005 < out["swing_peak_m"] < 0.3 and out["touchdowns_per_s"] > 1  # it steps, lifting its feet
     split = out["fell_low_contact_softness"] + out["fell_high_contact_softness"]
     assert split == out["robots_fell"] <= min(out["falls"], 4)
     stand = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--shown-cmd", "0", "0", "0",

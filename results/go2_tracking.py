@@ -7,8 +7,9 @@ on (as in training), hold one constant command; the deterministic policy (the ex
 control steps. Printed as one JSON line: the mean body-frame velocity (vx, vy, yaw rate) over all
 envs after the first 2 s, the falls (episodes ended by termination) and the robots that fell at least
 once, vy and those robots for the envs below and above the median of --split (a GO2_RANDOMIZATION
-quantity, as drawn for the first episode), and the task's reward per step with its terms. A gap that is
-already here is a gap of training, not of transfer to another model.
+quantity, as drawn for the first episode), the task's reward per step with its terms, and the feet's
+mean swing peak at touchdown (m above the terrain under the foot, sampled at the control rate, as the
+feet_height reward term sees it) with the touchdowns per second and robot. A gap that is already here is a gap of training, not of transfer to another model.
 
 --shown-cmd shows the policy another command than the one the reward scores, e.g. 0 0 0 to see what
 standing still earns under --cmd:
@@ -86,6 +87,7 @@ def main():
     cmd_cols = [f * envs.GO2_FRAME_DIM + start + i for f in range(env.history) for i in range(3)]
     shown_obs = torch.as_tensor(np.tile(np.multiply(shown, envs.GO2_OBS_SCALES["command"]), env.history))
     obs, vel, falls, reward, terms = env.reset(), [], 0, [], []
+    peak, peaks = np.zeros((a.envs, 4)), []  # each foot's highest point since its last contact
     split_by, fell = env.params[a.split].copy(), np.zeros(a.envs, bool)  # the first episode's draw; a fall redraws it
     with torch.no_grad():
         for t in range(a.steps):
@@ -95,11 +97,14 @@ def main():
             obs, r, terminated, _, info = env.step(action + a.action_noise * torch.randn(action.shape, generator=gen))
             falls += int(terminated.sum())
             fell |= terminated.numpy()
+            peak = np.maximum(peak, env.foot_height)
             if t >= 100:
                 vel.append(np.concatenate([env.base_lin_vel[:, :2], env.base_ang_vel[:, 2:]], 1))
                 reward.append(float(r.mean()))
                 terms.append(info["reward_terms"])
-    vel = np.mean(vel, 0)
+                peaks.append(peak[env.first_contact])
+            peak *= ~env.foot_contacts
+    vel, peaks = np.mean(vel, 0), np.concatenate(peaks)
     terms = {k: round(float(np.mean([d[k] for d in terms])), 5) for k in terms[0]}
     low = split_by < np.median(split_by)
     split_vy = lambda rows: round(float(vel[rows, 1].mean()), 3) if rows.any() and not rows.all() else None  # None: no spread
@@ -109,7 +114,9 @@ def main():
                       f"vy_high_{a.split}": split_vy(~low), f"fell_low_{a.split}": int(fell[low].sum()),
                       f"fell_high_{a.split}": int(fell[~low].sum()),
                       "reward_per_step": round(float(np.mean(reward)), 5),
-                      "reward_terms": {k: v for k, v in terms.items() if v}}))
+                      "reward_terms": {k: v for k, v in terms.items() if v},
+                      "swing_peak_m": round(float(peaks.mean()), 4) if len(peaks) else None,
+                      "touchdowns_per_s": round(len(peaks) / a.envs / ((a.steps - 100) * env.dt), 2)}))
 
 
 if __name__ == "__main__":
