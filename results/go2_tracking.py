@@ -9,7 +9,8 @@ envs after the first 2 s, the falls (episodes ended by termination) and the robo
 once, vy and those robots for the envs below and above the median of --split (a GO2_RANDOMIZATION
 quantity, as drawn for the first episode), the task's reward per step with its terms, and the feet's
 mean swing peak at touchdown (m above the terrain under the foot, sampled at the control rate, as the
-feet_height reward term sees it) with the touchdowns per second and robot. A gap that is already here is a gap of training, not of transfer to another model.
+feet_height reward term sees it) with the touchdowns per second and robot. A gap that is already here
+is a gap of training, not of transfer to another model.
 
 --shown-cmd shows the policy another command than the one the reward scores, e.g. 0 0 0 to see what
 standing still earns under --cmd:
@@ -97,6 +98,7 @@ def main():
             obs, r, terminated, _, info = env.step(action + a.action_noise * torch.randn(action.shape, generator=gen))
             falls += int(terminated.sum())
             fell |= terminated.numpy()
+            peak[terminated.numpy()] = 0.0  # a new episode: no swing carried over from the last
             peak = np.maximum(peak, env.foot_height)
             if t >= 100:
                 vel.append(np.concatenate([env.base_lin_vel[:, :2], env.base_ang_vel[:, 2:]], 1))
