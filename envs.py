@@ -1023,6 +1023,14 @@ def reward_feet_height(swing_peak, first_contact, cmd, target):
     return np.sum((swing_peak / target - 1) ** 2 * first_contact, 1) * moving
 
 
+def reward_feet_clearance(foot_height, foot_vel_xy, target):
+    # mujoco_playground Go1 _cost_feet_clearance: sum over feet |foot z - max_foot_height| * sqrt(|foot xy velocity|).
+    # A stance foot does not move, so it is paid over each swing, step by step, where feet_height's cost falls on
+    # the touchdown step alone and legged_gym's clip at 0 cancels most of it (results/go2.md). Here z is the
+    # height above the terrain under the foot, and the velocity the foot's mean over the control step.
+    return np.sum(np.abs(foot_height - target) * np.sqrt(np.linalg.norm(foot_vel_xy, axis=-1)), 1)
+
+
 def reward_collision(leg_contacts):
     return np.sum(leg_contacts, 1)
 
@@ -1055,11 +1063,12 @@ class Go2(MujocoVecEnv):
     reward_scales = {  # legged_gym convention: each term is scale * term * dt, the sum clipped at 0
         "tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5, "lin_vel_z": -2.0, "ang_vel_xy": -0.05,
         "orientation": -5.0, "torques": -2e-4, "dof_acc": -2.5e-7, "action_rate": -0.01,
-        "feet_air_time": 1.0, "feet_height": 0.0, "collision": -1.0, "dof_pos_limits": -10.0, "stand_still": -0.1,
+        "feet_air_time": 1.0, "feet_height": 0.0, "feet_clearance": 0.0, "collision": -1.0, "dof_pos_limits": -10.0,
+        "stand_still": -0.1,
         "base_height": -20.0,  # legged_gym's term (its Go2 scale is 0): without it PPO settles in a 0.14 m crouch
     }
     tracking_sigma = 0.25  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
-    foot_height_target = 0.1  # m, feet_height's swing peak (mujoco_playground Go1 max_foot_height: 0.1 flat)
+    foot_height_target = 0.1  # m, feet_height's swing peak and feet_clearance's height (playground Go1 max_foot_height)
     # feet_air_time pays (air time - this) at each touchdown: legged_gym 0.5 s, mujoco_playground Go1/Go2 0.1 s.
     # At 0.5 s short swings (the shipped policy's average ~0.12 s) are charged at every step; standing never is.
     feet_air_time_target = 0.5
@@ -1172,8 +1181,12 @@ class Go2(MujocoVecEnv):
         return self.contacts(["FL_foot", "FR_foot", "RL_foot", "RR_foot"])
 
     @property
+    def foot_pos(self):  # [N, 4, 3]: world positions of the foot spheres' centres
+        return np.stack([self.sensor(f"{f}_foot_pos") for f in ("FL", "FR", "RL", "RR")], 1)
+
+    @property
     def foot_height(self):  # [N, 4]: the lowest point of each foot sphere above the terrain under it
-        pos = np.stack([self.sensor(f"{f}_foot_pos") for f in ("FL", "FR", "RL", "RR")], 1)
+        pos = self.foot_pos
         return pos[..., 2] - self.foot_radius - self.terrain_height(pos[..., :2])
 
     # ------------------------------------------------------------------ observations
@@ -1209,7 +1222,8 @@ class Go2(MujocoVecEnv):
     def pre_step(self):
         if self.history > 1:  # the frame the policy acts on becomes the newest past one
             self.past = np.concatenate([self._obs[:, None, :GO2_FRAME_DIM], self.past[:, :-1]], 1)
-        return {"qd": self.joint_vel.copy(), "action": self.last_action.copy()}
+        return {"qd": self.joint_vel.copy(), "action": self.last_action.copy(),
+                "foot_xy": self.foot_pos[..., :2] if self.reward_scales["feet_clearance"] else None}
 
     def physics_step(self, action):
         # legged_gym's PD at the physics rate; self.tau keeps the last substep's torques, as legged_gym does.
@@ -1290,6 +1304,8 @@ class Go2(MujocoVecEnv):
                                                   self.feet_air_time_target),
             "feet_height": reward_feet_height(self.swing_peak_at_touchdown, self.first_contact, cmd,
                                               self.foot_height_target),
+            "feet_clearance": 0.0 if before["foot_xy"] is None else reward_feet_clearance(
+                self.foot_height, (self.foot_pos[..., :2] - before["foot_xy"]) / self.dt, self.foot_height_target),
             "collision": reward_collision(self.contacts([f"{l}_{p}" for p in ("thigh", "calf")
                                                          for l in ("FL", "FR", "RL", "RR")])),
             "dof_pos_limits": reward_dof_pos_limits(q, self.soft_low, self.soft_high),

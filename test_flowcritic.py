@@ -1257,6 +1257,33 @@ def test_go2_feet_height_rewards_the_swing_peak_at_touchdown():
     assert _genvs.reward_feet_height(np.ones((1, 4)), first, np.zeros((1, 3)), 0.08)[0] == 0  # standing
 
 
+def test_go2_feet_clearance_pays_the_swing_height_at_every_step():
+    env = _go2_make("Go2Stairs", 8, randomize=True, reward_scales={"feet_clearance": -2.0}, foot_height_target=0.12)
+    env.reset()
+    paid = 0.0
+    for _ in range(40):
+        before = env.pre_step()
+        pos0 = np.stack([env.sensor(f"{f}_foot_pos") for f in ("FL", "FR", "RL", "RR")], 1).copy()
+        env.step(torch.randn(8, 12) * 0.5)
+        pos1 = np.stack([env.sensor(f"{f}_foot_pos") for f in ("FL", "FR", "RL", "RR")], 1)
+        kept = env.ep_length > 0
+        term = env.reward_terms(before, env.last_action)["feet_clearance"]
+        for i in np.flatnonzero(kept):  # brute force: per foot |height above the step under it - target| sqrt(speed)
+            brute = 0.0
+            for f in range(4):
+                ground = env.terrain_height(pos1[i:i + 1, f, :2])[0]
+                speed = np.hypot(*(pos1[i, f, :2] - pos0[i, f, :2])) / env.dt
+                brute += abs(pos1[i, f, 2] - env.foot_radius - ground - 0.12) * np.sqrt(speed)
+            np.testing.assert_allclose(term[i], -2.0 * brute * env.dt, rtol=1e-9, atol=1e-12)
+        paid += term[kept].sum()
+    assert paid < 0
+    assert _genvs.reward_feet_clearance(np.full((1, 4), 0.03), np.zeros((1, 4, 2)), 0.12)[0] == 0  # feet at rest
+    env = _go2_make("Go2", 2)
+    assert env.pre_step()["foot_xy"] is None  # off by default: no lookups on the hot path
+    env.step(torch.zeros(2, 12))
+    assert np.all(env.reward_terms(env.pre_step(), env.last_action)["feet_clearance"] == 0)
+
+
 def test_go2_command_nonzero_prob_zeroes_each_axis_at_its_rate():
     env = _go2_make("Go2", 4000, command_nonzero_prob=(0.9, 0.25, 0.5), zero_command_prob=0.0,
                     command_range=(1.0, 1.0, 1.0))
