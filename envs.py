@@ -1458,6 +1458,9 @@ class Go2Stairs(Go2):
     xml = os.path.join(GO2_ASSETS, "scene_stairs.xml")
     heading_command = True  # as legged_gym on rough terrain: a yaw-rate command walks circles inside the pit
     init_max_level = 3
+    # legged_gym terrain.curriculum: False keeps every env on its first level (drawn from 0 .. init_max_level),
+    # so the hard rises stay in the batch instead of the robots that fail them moving down to the easy ones.
+    curriculum = True
     _curriculum = ("level",)
     height_map_res = 0.02
 
@@ -1506,7 +1509,7 @@ class Go2Stairs(Go2):
         return {"terrain_level": float(self.level.mean()), "stairs_rise": float(STAIRS_RISE[self.level].mean())}
 
     def _reset_rows(self, rows):
-        ended = rows[self.ep_length[rows] > 0]
+        ended = rows[self.ep_length[rows] > 0] if self.curriculum else rows[:0]
         dist = np.linalg.norm(self.qpos[ended, :2] - self.origin[ended, :2], axis=1)
         cmd_dist = np.linalg.norm(self.commands[ended, :2], axis=1) * self.max_episode_steps * self.dt
         up = dist > STAIRS_PLATFORM + STAIRS_TREAD * (STAIRS_STEPS - 1)

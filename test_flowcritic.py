@@ -1349,6 +1349,15 @@ def test_go2_stairs_builds_and_steps():
     env.ep_length[:] = 500
     env._reset_rows(np.arange(4))
     assert np.all((env.level == level + 1) | (level == _genvs.STAIRS_LEVELS - 1))
+    # Without it (legged_gym terrain.curriculum False) every env stays on the level it was drawn on.
+    fixed = _go2_make("Go2Stairs", 64, curriculum=False, init_max_level=9)
+    level = fixed.level.copy()
+    assert level.min() == 0 and level.max() == 9
+    for moved in (3.0, 0.0):  # out of the pit (up, with the curriculum), and standing (down)
+        fixed.qpos[:, 0] = level * _genvs.STAIRS_TILE + moved
+        fixed.ep_length[:] = 500
+        fixed._reset_rows(np.arange(64))
+        np.testing.assert_array_equal(fixed.level, level)
     assert env.metrics() == {"terrain_level": env.level.mean(), "stairs_rise": _genvs.STAIRS_RISE[env.level].mean()}
     assert env.step(torch.zeros(4, 12))[-1]["metrics"]["terrain_level"] == env.level.mean()
 
