@@ -1060,6 +1060,10 @@ class Go2(MujocoVecEnv):
     fields = ("sensordata",)
     kp, kd, action_scale, action_clip = 20.0, 0.5, 0.25, 100.0
     noise, randomize = True, True
+    # Our choice, not from the recipes: the chance that an env's draw is a corner of the GO2_RANDOMIZATION box
+    # (every quantity at one end of its range, each end with chance 1/2). Uniform draws come near a corner
+    # almost never (all 16 within 10 % of an end: 0.2^16 ~ 1e-11), yet a real robot can sit at several edges.
+    randomize_corner_prob = 0.0
     reward_scales = {  # legged_gym convention: each term is scale * term * dt, the sum clipped at 0
         "tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5, "lin_vel_z": -2.0, "ang_vel_xy": -0.05,
         "orientation": -5.0, "torques": -2e-4, "dof_acc": -2.5e-7, "action_rate": -0.01,
@@ -1099,6 +1103,9 @@ class Go2(MujocoVecEnv):
         for k in ("tracking_sigma", "foot_height_target", "feet_air_time_target"):
             if not 0 < options.get(k, getattr(cls, k)) < np.inf:
                 raise ValueError(f"{cls.__name__}: {k} must be a finite number > 0, got {options[k]}")
+        if not 0 <= options.get("randomize_corner_prob", cls.randomize_corner_prob) <= 1:
+            raise ValueError(f"{cls.__name__}: randomize_corner_prob must be in [0, 1], "
+                             f"got {options['randomize_corner_prob']}")
         if not all(0 <= p <= 1 for p in options.get("command_nonzero_prob", cls.command_nonzero_prob)):
             raise ValueError(f"{cls.__name__}: command_nonzero_prob must be 3 probabilities in [0, 1], "
                              f"got {list(options['command_nonzero_prob'])}")
@@ -1347,6 +1354,10 @@ class Go2(MujocoVecEnv):
         """A new draw of GO2_RANDOMIZATION for envs `rows`, written into their copies of the model."""
         for k, (low, high) in GO2_RANDOMIZATION.items():
             self.params[k][rows] = self.rng.uniform(low, high, len(rows))
+        if self.randomize_corner_prob > 0:
+            corner = rows[self.rng.random(len(rows)) < self.randomize_corner_prob]
+            for k, (low, high) in GO2_RANDOMIZATION.items():
+                self.params[k][corner] = np.where(self.rng.random(len(corner)) < 0.5, low, high)
         p, m, b = {k: v[rows] for k, v in self.params.items()}, self.model, self.base_id
         self.dof_damping[rows, 6:] = p["joint_damping"][:, None]  # leg joints (dofs 0-5: the free base)
         self.dof_frictionloss[rows, 6:] = p["joint_friction"][:, None]

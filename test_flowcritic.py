@@ -1187,6 +1187,26 @@ def test_go2_randomisation_changes_the_simulated_model_within_its_ranges():
     assert np.abs(pushed.qvel[:, :2] - v).max() > 0.1
 
 
+def test_go2_corner_draws_put_every_quantity_at_an_end_of_its_range():
+    ranges = _genvs.GO2_RANDOMIZATION
+    at_end = lambda env, k: np.isin(env.params[k], ranges[k])  # noqa: E731
+    corners = _go2_make("Go2", 64, randomize=True, randomize_corner_prob=1.0, frame_skip=1)
+    corners.reset()
+    for k in ranges:  # every env at a corner, both ends of every range drawn
+        assert at_end(corners, k).all() and len(np.unique(corners.params[k])) == 2, k
+    np.testing.assert_array_equal(corners.dof_damping[:, 6], corners.params["joint_damping"])  # and simulated
+    half = _go2_make("Go2", 400, randomize=True, randomize_corner_prob=0.5, frame_skip=1)
+    half.reset()
+    corner = np.all([at_end(half, k) for k in ranges], 0)
+    assert 0.4 < corner.mean() < 0.6 and not np.any([at_end(half, k)[~corner] for k in ranges])
+    # Off by default: the same uniform draws as before the option (same generator stream).
+    default, off = (_go2_make("Go2", 8, randomize=True, **kw) for kw in ({}, {"randomize_corner_prob": 0.0}))
+    default.reset(), off.reset()
+    assert all(np.array_equal(default.params[k], off.params[k]) and not at_end(off, k).any() for k in ranges)
+    with pytest.raises(ValueError, match="randomize_corner_prob must be in"):
+        _go2_make("Go2", 2, randomize_corner_prob=1.5)
+
+
 def test_go2_history_frames_are_the_observations_the_policy_saw():
     import envs
     env = envs.make("Go2", num_envs=6, seed=0, history=3, max_episode_steps=4)  # noise on, resets at step 4
