@@ -1062,7 +1062,7 @@ class Go2(MujocoVecEnv):
     noise, randomize = True, True
     # Our choice, not from the recipes: the chance that an env's draw is a corner of the GO2_RANDOMIZATION box
     # (every quantity at one end of its range, each end with chance 1/2). Uniform draws come near a corner
-    # almost never (all 16 within 10 % of an end: 0.2^16 ~ 1e-11), yet a real robot can sit at several edges.
+    # almost never (all 15 within 10 % of an end: 0.2^15 ~ 3e-11), yet a real robot can sit at several edges.
     randomize_corner_prob = 0.0
     reward_scales = {  # legged_gym convention: each term is scale * term * dt, the sum clipped at 0
         "tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5, "lin_vel_z": -2.0, "ang_vel_xy": -0.05,
