@@ -943,8 +943,9 @@ GO2_OBS_SCALES = {"base_ang_vel": [0.25] * 3, "projected_gravity": [1.0] * 3, "c
 # legged_gym noise_scales (uniform, in raw units; multiplied by the obs scale like legged_gym does).
 GO2_OBS_NOISE = {"base_ang_vel": 0.2, "projected_gravity": 0.05, "command": 0.0, "joint_pos": 0.01,
                  "joint_vel": 1.5, "last_action": 0.0}
-GO2_FRAME_DIM = sum(len(s) for s in GO2_OBS_SCALES.values())  # 45
-GO2_OBS_NOISE_VEC = np.concatenate([GO2_OBS_NOISE[k] * np.array(s) for k, s in GO2_OBS_SCALES.items()])
+# A trot: the feet's offsets in the gait cycle (FL, FR, RL, RR), the diagonal pairs half a cycle apart; a foot
+# is in stance over the first half of its cycle (walk-these-ways' trot, duty factor 0.5).
+GO2_TROT_OFFSETS = np.array([0.0, 0.5, 0.5, 0.0])
 
 # Domain randomisation: what differs between published Go2 models and the real robot, drawn uniformly per env
 # at every episode start (randomize=True; IMU and encoder noise is GO2_OBS_NOISE, switched by noise=True).
@@ -1031,6 +1032,30 @@ def reward_feet_clearance(foot_height, foot_vel_xy, target):
     return np.sum(np.abs(foot_height - target) * np.sqrt(np.linalg.norm(foot_vel_xy, axis=-1)), 1)
 
 
+def gait_stance(phase):
+    """[N, 4]: whether each foot's trot phase is in its stance half, at gait phase [N] in [0, 1)."""
+    return (phase[:, None] + GO2_TROT_OFFSETS) % 1 < 0.5
+
+
+def gait_swing_height(phase, apex):
+    """[N, 4]: each foot's swing-height reference, walk-these-ways' triangle (0 at lift-off and touchdown, apex
+    at mid-swing), 0 in stance."""
+    s = np.clip(((phase[:, None] + GO2_TROT_OFFSETS) % 1) * 2 - 1, 0, 1)  # swing progress 0..1 (0 in stance)
+    return apex * (1 - np.abs(2 * s - 1)) * (s > 0)
+
+
+def reward_gait_contact(contact, phase, cmd):
+    # unitree_rl_gym's humanoid "contact" term: the share of feet whose contact matches the clock's stance, while
+    # a command is given (standing is stand_still's).
+    return np.mean(contact == gait_stance(phase), 1) * (np.linalg.norm(cmd, axis=1) >= 0.01)
+
+
+def reward_gait_swing_height(foot_height, phase, cmd, apex):
+    # walk-these-ways feet_clearance_cmd_linear: (reference - foot height)^2 over the feet the clock has in swing.
+    swing = ~gait_stance(phase)
+    return np.sum((foot_height - gait_swing_height(phase, apex)) ** 2 * swing, 1) * (np.linalg.norm(cmd, axis=1) >= 0.01)
+
+
 def reward_collision(leg_contacts):
     return np.sum(leg_contacts, 1)
 
@@ -1068,11 +1093,15 @@ class Go2(MujocoVecEnv):
         "tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5, "lin_vel_z": -2.0, "ang_vel_xy": -0.05,
         "orientation": -5.0, "torques": -2e-4, "dof_acc": -2.5e-7, "action_rate": -0.01,
         "feet_air_time": 1.0, "feet_height": 0.0, "feet_clearance": 0.0, "collision": -1.0, "dof_pos_limits": -10.0,
-        "stand_still": -0.1,
+        "stand_still": -0.1, "gait_contact": 0.0, "gait_swing_height": 0.0,
         "base_height": -20.0,  # legged_gym's term (its Go2 scale is 0): without it PPO settles in a 0.14 m crouch
     }
+    # A gait clock (walk-these-ways, unitree_rl_gym's humanoids): a phase running at this many cycles per second
+    # from 0 at each episode start, shown to the policy as (sin, cos) of 2 pi phase after its other terms; the
+    # gait_* rewards score the feet against its trot. 0: no clock (the 45-dim frame).
+    gait_frequency = 0.0
     tracking_sigma = 0.25  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
-    foot_height_target = 0.1  # m, feet_height's swing peak and feet_clearance's height (playground Go1 max_foot_height)
+    foot_height_target = 0.1  # m, feet_height's swing peak, feet_clearance's height (playground Go1 max_foot_height), gait_swing_height's apex
     # feet_air_time pays (air time - this) at each touchdown: legged_gym 0.5 s, mujoco_playground Go1/Go2 0.1 s.
     # At 0.5 s short swings (the shipped policy's average ~0.12 s) are charged at every step; standing never is.
     feet_air_time_target = 0.5
@@ -1103,6 +1132,9 @@ class Go2(MujocoVecEnv):
         for k in ("tracking_sigma", "foot_height_target", "feet_air_time_target"):
             if not 0 < options.get(k, getattr(cls, k)) < np.inf:
                 raise ValueError(f"{cls.__name__}: {k} must be a finite number > 0, got {options[k]}")
+        if not 0 <= options.get("gait_frequency", cls.gait_frequency) < np.inf:
+            raise ValueError(f"{cls.__name__}: gait_frequency must be a finite number >= 0 (0: no clock), "
+                             f"got {options['gait_frequency']}")
         if not 0 <= options.get("randomize_corner_prob", cls.randomize_corner_prob) <= 1:
             raise ValueError(f"{cls.__name__}: randomize_corner_prob must be in [0, 1], "
                              f"got {options['randomize_corner_prob']}")
@@ -1115,7 +1147,11 @@ class Go2(MujocoVecEnv):
         opts = self.check_args(num_envs, seed, device, **options)  # before the buffers below are sized
         self.rng = np.random.default_rng(seed)
         n = num_envs
-        self.past = np.zeros((n, opts.get("history", self.history) - 1, GO2_FRAME_DIM))  # newest first
+        self.obs_scales = dict(GO2_OBS_SCALES, **({"gait_clock": [1.0, 1.0]} if opts.get("gait_frequency") else {}))
+        self.frame_dim = sum(len(s) for s in self.obs_scales.values())
+        self.obs_noise = np.concatenate([GO2_OBS_NOISE.get(k, 0.0) * np.array(s) for k, s in self.obs_scales.items()])
+        self.past = np.zeros((n, opts.get("history", self.history) - 1, self.frame_dim))  # newest first
+        self.gait_tick = np.zeros(n, dtype=np.int64)  # control steps since the episode start
         self.fresh = np.ones(n, dtype=bool)  # episode just started: no frames before the current one
         self.commands, self.origin = np.zeros((n, 3)), np.zeros((n, 3))
         self.heading, self.steering = np.zeros(n), np.zeros(n, dtype=bool)
@@ -1173,6 +1209,10 @@ class Go2(MujocoVecEnv):
         return quat_rotate_inverse(self.sensor("imu_quat"), g)
 
     @property
+    def gait_phase(self):  # [N] in [0, 1): the gait clock's phase, as go2_deploy's controller counts it
+        return (self.gait_tick * self.dt * self.gait_frequency) % 1
+
+    @property
     def joint_pos(self):
         return self.qpos[:, 7:]
 
@@ -1198,21 +1238,24 @@ class Go2(MujocoVecEnv):
 
     # ------------------------------------------------------------------ observations
     def obs_terms(self):
-        return {"base_ang_vel": self.base_ang_vel, "projected_gravity": self.projected_gravity,
-                "command": self.commands, "joint_pos": self.joint_pos - GO2_DEFAULT_Q,
-                "joint_vel": self.joint_vel, "last_action": self.last_action}
+        terms = {"base_ang_vel": self.base_ang_vel, "projected_gravity": self.projected_gravity,
+                 "command": self.commands, "joint_pos": self.joint_pos - GO2_DEFAULT_Q,
+                 "joint_vel": self.joint_vel, "last_action": self.last_action}
+        if self.gait_frequency:
+            terms["gait_clock"] = np.stack([np.sin(2 * np.pi * self.gait_phase), np.cos(2 * np.pi * self.gait_phase)], 1)
+        return terms
 
     def set_state(self, qpos, qvel):
         self.fresh[:] = True  # a new state: the frames before it are not its history
         return super().set_state(qpos, qvel)
 
     def clean_observation(self):
-        return np.concatenate([v * np.array(GO2_OBS_SCALES[k]) for k, v in self.obs_terms().items()], 1)
+        return np.concatenate([v * np.array(self.obs_scales[k]) for k, v in self.obs_terms().items()], 1)
 
     def observation(self):
         obs = self.clean_observation()
         if self.noise:
-            obs = obs + self.rng.uniform(-1, 1, obs.shape) * GO2_OBS_NOISE_VEC
+            obs = obs + self.rng.uniform(-1, 1, obs.shape) * self.obs_noise
         if self.history == 1:
             return obs
         self.past[self.fresh] = obs[self.fresh, None]
@@ -1228,7 +1271,7 @@ class Go2(MujocoVecEnv):
     # ------------------------------------------------------------------ physics
     def pre_step(self):
         if self.history > 1:  # the frame the policy acts on becomes the newest past one
-            self.past = np.concatenate([self._obs[:, None, :GO2_FRAME_DIM], self.past[:, :-1]], 1)
+            self.past = np.concatenate([self._obs[:, None, :self.frame_dim], self.past[:, :-1]], 1)
         return {"qd": self.joint_vel.copy(), "action": self.last_action.copy(),
                 "foot_xy": self.foot_pos[..., :2] if self.reward_scales["feet_clearance"] else None}
 
@@ -1258,6 +1301,7 @@ class Go2(MujocoVecEnv):
         filt = contact | self.last_contact
         self.last_contact = contact
         self.first_contact = (self.air_time > 0) & filt
+        self.gait_tick += 1
         self.air_time += self.dt
         self.air_time_at_touchdown = self.air_time.copy()
         self.air_time *= ~filt
@@ -1317,6 +1361,9 @@ class Go2(MujocoVecEnv):
                                                          for l in ("FL", "FR", "RL", "RR")])),
             "dof_pos_limits": reward_dof_pos_limits(q, self.soft_low, self.soft_high),
             "stand_still": reward_stand_still(q, GO2_DEFAULT_Q, cmd),
+            "gait_contact": reward_gait_contact(self.foot_contacts, self.gait_phase, cmd),
+            "gait_swing_height": 0.0 if not self.reward_scales["gait_swing_height"] else reward_gait_swing_height(
+                self.foot_height, self.gait_phase, cmd, self.foot_height_target),
             "base_height": reward_base_height(self.qpos[:, 2] - self.terrain_height(self.qpos[:, :2])),
         }
         terms = {k: self.reward_scales[k] * raw[k] * self.dt for k in self.reward_scales}
@@ -1388,6 +1435,7 @@ class Go2(MujocoVecEnv):
         self._resample_commands(rows)
         self.last_action[rows], self.target[rows] = 0.0, GO2_DEFAULT_Q
         self.air_time[rows], self.last_contact[rows], self.swing_peak[rows] = 0.0, False, 0.0
+        self.gait_tick[rows] = 0
         self.fresh[rows] = True
         self.ep_return[rows] = 0.0
         self.ep_length[rows] = 0
@@ -1398,8 +1446,8 @@ class Go2(MujocoVecEnv):
                 "action_scale": self.action_scale, "action_clip": self.action_clip,
                 "clamp_targets_to_joint_range": False,  # the PD acts on the unclamped target, as in legged_gym
                 "control_dt": self.dt, "sim_dt": float(self.model.opt.timestep),
-                "obs_terms": [{"name": k, "dim": len(s), "scale": list(s)} for k, s in GO2_OBS_SCALES.items()],
-                "obs_history": self.history}
+                "obs_terms": [{"name": k, "dim": len(s), "scale": list(s)} for k, s in self.obs_scales.items()],
+                "obs_history": self.history, **({"gait_frequency": self.gait_frequency} if self.gait_frequency else {})}
 
 
 STAIRS_LEVELS, STAIRS_TILE, STAIRS_PLATFORM, STAIRS_TREAD, STAIRS_STEPS, STAIRS_WIDTH = 10, 6.0, 1.0, 0.3, 6, 16.0

@@ -50,7 +50,8 @@ DEFAULT_SCRIPT = (  # ((vx, vy, wz), seconds): walk forward, sideways, turn, sto
 )
 GO2_JOINTS = [f"{leg}_{part}_joint" for leg in ("FL", "FR", "RL", "RR") for part in ("hip", "thigh", "calf")]
 OBS_TERM_DIMS = {"base_ang_vel": 3, "projected_gravity": 3, "command": 3,
-                 "joint_pos": 12, "joint_vel": 12, "last_action": 12}
+                 "joint_pos": 12, "joint_vel": 12, "last_action": 12,
+                 "gait_clock": 2}  # the controller's own clock: sin, cos of 2 pi gait_frequency t
 REPO = Path(__file__).resolve().parent
 
 # --terrain clutter: the training task's obstacles (envs.GO2_CLUTTER, same sizes and density), fixed to the
@@ -328,6 +329,10 @@ def check_metadata(meta):
         if term["dim"] != OBS_TERM_DIMS[term["name"]] or np.shape(term["scale"]) != (term["dim"],):
             raise ValueError(f"observation term {term['name']!r} has the wrong size")
         np.asarray(term["scale"], dtype=np.float64)
+    if any(term["name"] == "gait_clock" for term in meta["obs_terms"]):
+        f = meta.get("gait_frequency")
+        if not isinstance(f, (int, float)) or not 0 < f < math.inf:
+            raise ValueError(f"gait_clock needs a gait_frequency > 0 (Hz), got {f!r}")
     history = meta.get("obs_history", 1)
     if not isinstance(history, int) or history < 1:
         raise ValueError(f"obs_history must be an integer >= 1, got {history!r}")
@@ -476,10 +481,13 @@ def roll_pitch(quat):
     return math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)), math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
 
 
-def observation(meta, gyro, quat, command, q, qdot, last_action):
-    """The policy observation: each term of meta["obs_terms"] in its order, raw value times its scale."""
+def observation(meta, gyro, quat, command, q, qdot, last_action, t=0.0):
+    """The policy observation: each term of meta["obs_terms"] in its order, raw value times its scale;
+    t is the time since the controller started (s), for the gait clock."""
+    phase = 2 * math.pi * ((meta.get("gait_frequency", 0.0) * t) % 1)
     raw = {"base_ang_vel": gyro, "projected_gravity": projected_gravity(quat), "command": command,
-           "joint_pos": q - np.asarray(meta["default_joint_pos"]), "joint_vel": qdot, "last_action": last_action}
+           "joint_pos": q - np.asarray(meta["default_joint_pos"]), "joint_vel": qdot, "last_action": last_action,
+           "gait_clock": [math.sin(phase), math.cos(phase)]}
     return np.concatenate([np.asarray(raw[t["name"]]) * np.asarray(t["scale"]) for t in meta["obs_terms"]]
                           ).astype(np.float32)
 
@@ -691,7 +699,7 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
                         fall, fall_tick = f"base height {height:.3f} m < {MIN_BASE_HEIGHT} m", tick
                     if fall is None:
                         steps_climbed = max(steps_climbed, step)
-                        frame = observation(meta, gyro, quat, command, q, qdot, last_action)
+                        frame = observation(meta, gyro, quat, command, q, qdot, last_action, tick * control_dt)
                         past = [frame] * (meta.get("obs_history", 1) - 1) if past is None else past
                         obs = np.concatenate([frame, *past])
                         past = [frame, *past[:-1]] if past else past

@@ -1304,6 +1304,51 @@ def test_go2_feet_clearance_pays_the_swing_height_at_every_step():
     assert np.all(env.reward_terms(env.pre_step(), env.last_action)["feet_clearance"] == 0)
 
 
+def test_go2_gait_clock_is_observed_and_scores_the_feet_against_its_trot():
+    f, apex = 2.5, 0.12
+    env = _go2_make("Go2Stairs", 6, randomize=True, gait_frequency=f, foot_height_target=apex, history=2,
+                    reward_scales={"gait_contact": 0.3, "gait_swing_height": -20.0})
+    assert env.frame_dim == 47 and env.obs_dim == 2 * 47
+    assert [t["name"] for t in env.export_metadata()["obs_terms"]][-1] == "gait_clock"
+    assert env.export_metadata()["gait_frequency"] == f
+    obs = env.reset().numpy()
+    np.testing.assert_allclose(obs[:, 45:47], [[0.0, 1.0]] * 6)  # phase 0 at the episode start
+    env.commands[:3], env.commands[3:] = [0.5, 0.0, 0.0], 0.0  # moving: scored; standing: never
+    env.steering[:] = False  # the commands stay as set
+    scored = np.zeros(2)
+    for _ in range(30):
+        before = env.pre_step()
+        obs, *_ = env.step(torch.randn(6, 12) * 0.5)
+        kept = env.ep_length > 0
+        terms = env.reward_terms(before, env.last_action)
+        for i in np.flatnonzero(kept):  # brute force, foot by foot: FL and RR in phase, FR and RL half a cycle on
+            phase = (env.ep_length[i] * f * env.dt) % 1
+            np.testing.assert_allclose(obs[i, 45:47].numpy(), [np.sin(2 * np.pi * phase), np.cos(2 * np.pi * phase)],
+                                       atol=1e-6)
+            contact, height = env.foot_contacts[i], env.foot_height[i]
+            match, cost = 0.0, 0.0
+            for foot, offset in enumerate((0.0, 0.5, 0.5, 0.0)):
+                p = (phase + offset) % 1
+                stance = p < 0.5
+                match += contact[foot] == stance
+                if not stance:
+                    ref = apex * (1 - abs(2 * (2 * p - 1) - 1))  # 0 at lift-off and touchdown, apex at mid-swing
+                    cost += (height[foot] - ref) ** 2
+            moving = i < 3
+            np.testing.assert_allclose(terms["gait_contact"][i], 0.3 * match / 4 * moving * env.dt, atol=1e-12)
+            np.testing.assert_allclose(terms["gait_swing_height"][i], -20.0 * cost * moving * env.dt, rtol=1e-9,
+                                       atol=1e-15)
+            scored += [terms["gait_contact"][i] != 0, terms["gait_swing_height"][i] != 0]
+    assert scored.min() > 0
+    past = env.step(torch.zeros(6, 12))[0].numpy()  # the frame before is the observation of the step before
+    kept = env.ep_length > 1
+    assert kept.any()
+    np.testing.assert_allclose(past[kept, 47 + 45:], obs[kept, 45:47].numpy(), atol=1e-6)
+    assert _go2_make("Go2", 2).frame_dim == 45  # off by default: the 45-dim frame
+    with pytest.raises(ValueError, match="gait_frequency must be a finite number >= 0"):
+        _go2_make("Go2", 2, gait_frequency=-1.0)
+
+
 def test_go2_command_nonzero_prob_zeroes_each_axis_at_its_rate():
     env = _go2_make("Go2", 4000, command_nonzero_prob=(0.9, 0.25, 0.5), zero_command_prob=0.0,
                     command_range=(1.0, 1.0, 1.0))
@@ -1491,13 +1536,14 @@ def _go2_metadata(obs_dim=45, history=1):
             **_dj.loads(_go2_export_metadata()), "obs_history": history}
 
 
-def _untrained_policy(path, net_obs_dim=45, meta_obs_dim=45, out_gain=1.0, history=1):
-    """An exported policy as flowcritic.py writes it; out_gain scales the last layer (1: near-zero actions)."""
+def _untrained_policy(path, net_obs_dim=45, meta_obs_dim=45, out_gain=1.0, history=1, **meta):
+    """An exported policy as flowcritic.py writes it; out_gain scales the last layer (1: near-zero actions);
+    meta overrides metadata fields."""
     torch.manual_seed(0)
     actor = _dfc.Actor(net_obs_dim, 12, (64, 64))
     with torch.no_grad():
         actor.mean[-1].weight.mul_(out_gain)
-    _dfc.export_policy(str(path), actor, _dfc.Normalizer(net_obs_dim), _go2_metadata(meta_obs_dim, history))
+    _dfc.export_policy(str(path), actor, _dfc.Normalizer(net_obs_dim), {**_go2_metadata(meta_obs_dim, history), **meta})
     return str(path)
 
 
@@ -1511,27 +1557,27 @@ def _random_go2_state(model, rng):
     return qpos, qvel
 
 
-def _deploy_obs(model, qpos, qvel, meta, command, last_action):
+def _deploy_obs(model, qpos, qvel, meta, command, last_action, t=0.0):
     data = _dmj.MjData(model)
     data.qpos[:], data.qvel[:] = qpos, qvel
     _dmj.mj_forward(model, data)
     robot = go2_deploy.Go2(model, meta["torque_limits"])
     gyro, quat = robot.imu(data)
     q, qdot = robot.encoders(data)
-    return go2_deploy.observation(meta, gyro, quat, command, q, qdot, last_action)
+    return go2_deploy.observation(meta, gyro, quat, command, q, qdot, last_action, t)
 
 
-def _go2_env_without_noise(randomize=True, name="Go2"):
+def _go2_env_without_noise(randomize=True, name="Go2", **kw):
     if _go2_task() is None:
         pytest.skip("envs.py has no Go2 task yet")
     import envs
-    return envs.make(name, num_envs=1, seed=0, noise=False, randomize=randomize)
+    return envs.make(name, num_envs=1, seed=0, noise=False, randomize=randomize, **kw)
 
 
-@pytest.mark.parametrize("name", ["Go2", "Go2Clutter", "Go2Stairs"])
-def test_deploy_observation_equals_training_env_observation(name):
-    env = _go2_env_without_noise(name=name)
-    meta = {**_go2_metadata(), **env.export_metadata()}
+@pytest.mark.parametrize("name,clock", [("Go2", 0.0), ("Go2Clutter", 0.0), ("Go2Stairs", 0.0), ("Go2Stairs", 2.5)])
+def test_deploy_observation_equals_training_env_observation(name, clock):
+    env = _go2_env_without_noise(name=name, gait_frequency=clock)
+    meta = {**_go2_metadata(45 + 2 * bool(clock)), **env.export_metadata()}
     go2_deploy.check_metadata(meta)
     rng = np.random.default_rng(0)
     env.reset()
@@ -1540,19 +1586,26 @@ def test_deploy_observation_equals_training_env_observation(name):
         command, last_action = np.array([0.7, -0.4, 0.6]), rng.normal(size=12)
         env.commands[:] = command
         env.last_action[:] = last_action
+        tick = rng.integers(0, 1000)  # the env's clock after tick steps; go2_deploy's at tick x control_dt
+        env.gait_tick[:] = tick
         obs_env = env.set_state(qpos[None], qvel[None])[0].numpy()
-        obs_deploy = _deploy_obs(env.model, qpos, qvel, meta, command, last_action)
+        obs_deploy = _deploy_obs(env.model, qpos, qvel, meta, command, last_action, tick * env.dt)
+        assert obs_deploy.shape == obs_env.shape == (45 + 2 * bool(clock),)
         np.testing.assert_allclose(obs_deploy, obs_env, atol=1e-5)
 
 
-@pytest.mark.parametrize("history", [1, 3])
-def test_deploy_loop_at_training_rate_reproduces_env_rollout(tmp_path, history):
+@pytest.mark.parametrize("history,clock", [(1, 0.0), (3, 0.0), (3, 2.0)])
+def test_deploy_loop_at_training_rate_reproduces_env_rollout(tmp_path, monkeypatch, history, clock):
     """Same policy, start state and command: go2_deploy at the training physics rate (its own sensors,
-    observation, frame history and PD) follows the training env's rollout (PD inside MuJoCo's actuators)."""
+    observation, frame history, gait clock and PD) follows the training env's rollout (PD inside MuJoCo's
+    actuators), and its clock reads as the env's at every control tick."""
     import envs
-    env = envs.make("Go2", num_envs=1, seed=0, noise=False, randomize=False, history=history)
-    dim = 45 * history  # actions of ~0.1-1 below: it moves
-    policy_path = _untrained_policy(tmp_path / "policy.pt", dim, dim, out_gain=10.0, history=history)
+    env = envs.make("Go2", num_envs=1, seed=0, noise=False, randomize=False, history=history, gait_frequency=clock)
+    dim = env.frame_dim * history  # actions of ~0.1-1 below: it moves
+    layout = {k: v for k, v in env.export_metadata().items() if k in ("obs_terms", "gait_frequency")}
+    policy_path = _untrained_policy(tmp_path / "policy.pt", dim, dim, out_gain=10.0, history=history, **layout)
+    frames, observation = [], go2_deploy.observation
+    monkeypatch.setattr(go2_deploy, "observation", lambda *a: frames.append(observation(*a)) or frames[-1])
     meta = _go2_metadata()
     ticks, cmd = 100, (0.5, 0.0, 0.0)
     result = go2_deploy.run(go2_deploy.Args(policy=policy_path, xml=env.xml, cmd=cmd, duration=ticks * 0.02,
@@ -1565,15 +1618,19 @@ def test_deploy_loop_at_training_rate_reproduces_env_rollout(tmp_path, history):
     env.commands[:], env.last_action[:] = cmd, 0.0
     obs, policy, vel = env.set_state(data.qpos[None].copy(), data.qvel[None].copy()), torch.jit.load(policy_path), []
     truth = go2_deploy.Go2(env.model, meta["torque_limits"])
+    env_frames = [obs[0, :env.frame_dim].numpy()]
     for _ in range(ticks - 1):
         with torch.no_grad():
             obs, _, terminated, truncated, _ = env.step(policy(obs))
         assert not (terminated | truncated).any()
+        env_frames.append(obs[0, :env.frame_dim].numpy())
         data.qpos[:], data.qvel[:] = env.qpos[0], env.qvel[0]
         vel.append(truth.base_velocity(data))
     skip = round(go2_deploy.TRANSIENT_S / 0.02)
     np.testing.assert_allclose(result["segments"][0]["vel"], np.mean(vel[skip - 1:], 0), atol=2e-3)
     assert abs(result["segments"][0]["vel"][0]) > 0.01  # the check is not vacuous
+    assert len(frames) == ticks
+    np.testing.assert_allclose(np.array(frames)[:, 45:], np.array(env_frames)[:, 45:], atol=1e-6)  # the clock
 
 
 def test_deploy_maps_actuators_and_imu_by_name_not_index(tmp_path):
@@ -1712,7 +1769,10 @@ def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
     torch.jit.save(torch.jit.script(torch.nn.Linear(45, 12)), str(tmp_path / "nometa.pt"))
     ant_meta = {"format": "flowcritic-policy/1", "env": "Ant", "obs_dim": 105, "act_dim": 8}
     _dfc.export_policy(str(tmp_path / "ant.pt"), _dfc.Actor(105, 8, (8,)), _dfc.Normalizer(105), ant_meta)
+    clock_terms = _go2_metadata()["obs_terms"] + [{"name": "gait_clock", "dim": 2, "scale": [1.0, 1.0]}]
+    _untrained_policy(tmp_path / "noclock.pt", 47, 47, obs_terms=clock_terms)  # a clock without its frequency
     for name, msg in [("obs48.pt", "does not accept observations of size 45"), ("meta48.pt", "obs_dim 48 != 45"),
+                      ("noclock.pt", "gait_clock needs a gait_frequency > 0"),
                       ("garbage.pt", "not a TorchScript file"), ("nometa.pt", "no readable metadata"),
                       ("missing.pt", "not found"), ("ant.pt", "trained on 'Ant', not on a Go2 task")]:
         with pytest.raises(go2_deploy.DeployError, match=msg):

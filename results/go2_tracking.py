@@ -77,16 +77,16 @@ def main():
         sys.exit(f"error: --policy {a.policy} is a policy for {meta.get('env')}, not a Go2")
     torch.set_num_threads(1)
     try:
-        env = envs.make(a.task, num_envs=a.envs, seed=a.seed, **{**kwargs, "history": meta.get("obs_history", 1),
+        env = envs.make(a.task, num_envs=a.envs, seed=a.seed, **{**kwargs, "history": meta.get("obs_history", 1), "gait_frequency": meta.get("gait_frequency", 0.0),
                         "command_resample_steps": 10**9, "max_episode_steps": 10**9})
     except (TypeError, ValueError) as e:
         sys.exit(f"error: --env-kwargs: {e}")
     shown = a.cmd if a.shown_cmd is None else a.shown_cmd
     gen = torch.Generator().manual_seed(a.seed)
-    names = list(envs.GO2_OBS_SCALES)  # the frame's layout: each term's columns in this order
-    start = sum(len(envs.GO2_OBS_SCALES[k]) for k in names[:names.index("command")])
-    cmd_cols = [f * envs.GO2_FRAME_DIM + start + i for f in range(env.history) for i in range(3)]
-    shown_obs = torch.as_tensor(np.tile(np.multiply(shown, envs.GO2_OBS_SCALES["command"]), env.history))
+    names = list(env.obs_scales)  # the frame's layout: each term's columns in this order
+    start = sum(len(env.obs_scales[k]) for k in names[:names.index("command")])
+    cmd_cols = [f * env.frame_dim + start + i for f in range(env.history) for i in range(3)]
+    shown_obs = torch.as_tensor(np.tile(np.multiply(shown, env.obs_scales["command"]), env.history))
     obs, vel, falls, reward, terms = env.reset(), [], 0, [], []
     peak, peaks = np.zeros((a.envs, 4)), []  # each foot's highest point since its last contact
     split_by, fell = env.params[a.split].copy(), np.zeros(a.envs, bool)  # the first episode's draw; a fall redraws it
