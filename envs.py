@@ -1052,8 +1052,8 @@ def reward_gait_contact(contact, phase, cmd):
 
 def reward_gait_swing_height(foot_height, phase, cmd, apex):
     # walk-these-ways feet_clearance_cmd_linear: (reference - foot height)^2 over the feet the clock has in swing.
-    swing = ~gait_stance(phase)
-    return np.sum((foot_height - gait_swing_height(phase, apex)) ** 2 * swing, 1) * (np.linalg.norm(cmd, axis=1) >= 0.01)
+    cost = np.sum((foot_height - gait_swing_height(phase, apex)) ** 2 * ~gait_stance(phase), 1)
+    return cost * (np.linalg.norm(cmd, axis=1) >= 0.01)
 
 
 def reward_collision(leg_contacts):
@@ -1101,7 +1101,8 @@ class Go2(MujocoVecEnv):
     # gait_* rewards score the feet against its trot. 0: no clock (the 45-dim frame).
     gait_frequency = 0.0
     tracking_sigma = 0.25  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
-    foot_height_target = 0.1  # m, feet_height's swing peak, feet_clearance's height (playground Go1 max_foot_height), gait_swing_height's apex
+    # m: feet_height's swing peak and feet_clearance's height (playground Go1 max_foot_height), gait_swing_height's apex
+    foot_height_target = 0.1
     # feet_air_time pays (air time - this) at each touchdown: legged_gym 0.5 s, mujoco_playground Go1/Go2 0.1 s.
     # At 0.5 s short swings (the shipped policy's average ~0.12 s) are charged at every step; standing never is.
     feet_air_time_target = 0.5
@@ -1242,7 +1243,8 @@ class Go2(MujocoVecEnv):
                  "command": self.commands, "joint_pos": self.joint_pos - GO2_DEFAULT_Q,
                  "joint_vel": self.joint_vel, "last_action": self.last_action}
         if self.gait_frequency:
-            terms["gait_clock"] = np.stack([np.sin(2 * np.pi * self.gait_phase), np.cos(2 * np.pi * self.gait_phase)], 1)
+            angle = 2 * np.pi * self.gait_phase
+            terms["gait_clock"] = np.stack([np.sin(angle), np.cos(angle)], 1)
         return terms
 
     def set_state(self, qpos, qvel):
