@@ -60,7 +60,8 @@ CLUTTER = [("stick", 14, (0.010, 0.020), (0.10, 0.30)), ("ball", 10, (0.010, 0.0
 CLUTTER_DENSITY, CLUTTER_RADIUS, CLUTTER_CLEAR = 24 / (math.pi * 2.5**2), 6.0, 0.5  # per m^2, m, m
 # --terrain stairs: STAIRS_STEPS solid steps of --rise up, straight ahead (+x) of the start, then a platform;
 # the first step's edge is 0.6-1.0 m ahead (drawn from --seed). steps_climbed = the highest step under the base.
-STAIRS_STEPS, STAIRS_TREAD, STAIRS_WIDTH, STAIRS_PLATFORM = 6, 0.3, 3.0, 2.0  # -, m, m, m
+# The platform is long enough that a robot which climbs at 0.5 m/s does not walk off its far edge within 10 s.
+STAIRS_STEPS, STAIRS_TREAD, STAIRS_WIDTH, STAIRS_PLATFORM = 6, 0.3, 3.0, 4.0  # -, m, m, m
 
 # Held-out Go2 models (--variants): edits of the loaded model and of its motors, inside and at the edges of the
 # training ranges (envs.GO2_RANDOMIZATION), and two written from other published Go2 MJCFs (source keys of
