@@ -203,10 +203,15 @@ class Actor(nn.Module):
         return torch.distributions.Normal(mean, self.logstd.exp().expand_as(mean), validate_args=False)
 
 
+# oneDNN has bf16 kernels only on CPUs with avx512_bf16, AMX or avx512 (its bf16 inner product is refused on an
+# AVX2-only CPU, e.g. some AMD EPYC VMs); elsewhere bf16 runs through torch's own (slower) kernels.
+ONEDNN_BF16 = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 def linear_relu(x, lin):
     """relu(lin(x)). In bf16 on the CPU this is oneDNN's fused linear+ReLU, which saves a pass over
     the activations: the return sampling runs ~1.4x faster on this machine (see README, benchmark)."""
-    if x.dtype == torch.bfloat16 and x.device.type == "cpu" and not torch.is_grad_enabled():
+    if x.dtype == torch.bfloat16 and x.device.type == "cpu" and ONEDNN_BF16 and not torch.is_grad_enabled():
         return torch.ops.mkldnn._linear_pointwise(x, lin.weight, lin.bias, "relu", [], "")
     return torch.relu(lin(x))
 

@@ -51,7 +51,7 @@ def test_fused_bf16_sampling_path_equals_plain_bf16_path():
     f = copy.deepcopy(_field(7, (64, 64, 64))).to(torch.bfloat16)
     obs, eps = torch.randn(300, 7), torch.randn(300, 10)
     with torch.inference_mode():
-        fused = fc.sample_returns(f, obs, eps)  # oneDNN linear+ReLU (grad disabled)
+        fused = fc.sample_returns(f, obs, eps)  # oneDNN linear+ReLU (grad disabled), where the CPU has its bf16
     plain = fc.sample_returns(f, obs, eps).detach()  # grad enabled: plain linear, relu
     torch.testing.assert_close(fused, plain)
 
