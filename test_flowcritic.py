@@ -1985,20 +1985,43 @@ def _snapshot(*folders):
     return {p: (p.stat().st_mtime_ns, p.read_bytes()) for f in folders for p in f.rglob("*") if p.is_file()}
 
 
-@pytest.mark.parametrize("program, argv", BAD_CLI, ids=[f"{p} {' '.join(a)}" for p, a in BAD_CLI])
-def test_bad_cli_input_is_refused(program, argv, tmp_path, _bad_inputs):
-    (tmp_path / "existing.mp4").write_bytes(b"an earlier recording")
-    (tmp_path / "toy.png").write_bytes(b"an earlier figure")
-    argv = [a.replace("{tmp}", str(tmp_path)).replace("{inputs}", str(_bad_inputs)) for a in argv]
+@pytest.fixture(scope="module")
+def _bad_cli_runs(tmp_path_factory, _bad_inputs):
+    """Every BAD_CLI case, each in its own folder, as many at once as there are cores: a refused run is mostly
+    the program's start (importing torch, 2-6 s of one core), so run one after another they took half the file's
+    time. -> for each case (its folder, the folder's files before, the finished process), and whether the shared
+    inputs and assets/ were left untouched by all of them."""
+    from concurrent.futures import ThreadPoolExecutor
+
     assets = _DROOT / "assets"
-    before = _snapshot(tmp_path, _bad_inputs), {p: p.stat().st_mtime_ns for p in assets.rglob("*")}
+    shared = lambda: (_snapshot(_bad_inputs), {p: p.stat().st_mtime_ns for p in assets.rglob("*")})
     env = {k: v for k, v in _gos.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    p = _dsp.run([_dsys.executable, str(_DROOT / program), *argv], cwd=tmp_path, env=env,
-                capture_output=True, text=True, timeout=120)
+
+    def run(case):
+        program, argv = case
+        tmp = tmp_path_factory.mktemp("bad_cli")
+        (tmp / "existing.mp4").write_bytes(b"an earlier recording")
+        (tmp / "toy.png").write_bytes(b"an earlier figure")
+        argv = [a.replace("{tmp}", str(tmp)).replace("{inputs}", str(_bad_inputs)) for a in argv]
+        before = _snapshot(tmp)
+        return tmp, before, _dsp.run([_dsys.executable, str(_DROOT / program), *argv], cwd=tmp, env=env,
+                                     capture_output=True, text=True, timeout=300)
+
+    shared_before = shared()
+    with ThreadPoolExecutor(_gos.cpu_count() or 1) as pool:
+        runs = list(pool.map(run, BAD_CLI))
+    return runs, shared() == shared_before
+
+
+@pytest.mark.parametrize("case", range(len(BAD_CLI)), ids=[f"{p} {' '.join(a)}" for p, a in BAD_CLI])
+def test_bad_cli_input_is_refused(case, _bad_cli_runs):
+    runs, shared_untouched = _bad_cli_runs
+    tmp, before, p = runs[case]
     assert p.returncode != 0
     assert len(p.stderr.splitlines()) == 1 and p.stderr.startswith("error: "), p.stderr
     assert "Traceback" not in p.stderr and p.stdout == "", p.stdout
-    assert (_snapshot(tmp_path, _bad_inputs), {p: p.stat().st_mtime_ns for p in assets.rglob("*")}) == before
+    assert _snapshot(tmp) == before  # nothing written or overwritten in the run's folder
+    assert shared_untouched  # nor in the inputs or assets/ (checked once, after every case has run)
 
 
 def test_distribution_script_runs_and_keeps_its_outputs(tmp_path):
