@@ -1032,15 +1032,20 @@ def reward_feet_clearance(foot_height, foot_vel_xy, target):
     return np.sum(np.abs(foot_height - target) * np.sqrt(np.linalg.norm(foot_vel_xy, axis=-1)), 1)
 
 
+def gait_feet_phase(phase):
+    """[N, 4]: each foot's own trot phase in [0, 1) (stance in the first half), at gait phase [N] in [0, 1)."""
+    return (phase[:, None] + GO2_TROT_OFFSETS) % 1
+
+
 def gait_stance(phase):
     """[N, 4]: whether each foot's trot phase is in its stance half, at gait phase [N] in [0, 1)."""
-    return (phase[:, None] + GO2_TROT_OFFSETS) % 1 < 0.5
+    return gait_feet_phase(phase) < 0.5
 
 
 def gait_swing_height(phase, apex):
     """[N, 4]: each foot's swing-height reference, walk-these-ways' triangle (0 at lift-off and touchdown, apex
     at mid-swing), 0 in stance."""
-    s = np.clip(((phase[:, None] + GO2_TROT_OFFSETS) % 1) * 2 - 1, 0, 1)  # swing progress 0..1 (0 in stance)
+    s = np.clip(gait_feet_phase(phase) * 2 - 1, 0, 1)  # swing progress 0..1 (0 in stance)
     return apex * (1 - np.abs(2 * s - 1)) * (s > 0)
 
 
@@ -1148,7 +1153,8 @@ class Go2(MujocoVecEnv):
         opts = self.check_args(num_envs, seed, device, **options)  # before the buffers below are sized
         self.rng = np.random.default_rng(seed)
         n = num_envs
-        self.obs_scales = dict(GO2_OBS_SCALES, **({"gait_clock": [1.0, 1.0]} if opts.get("gait_frequency") else {}))
+        clock = opts.get("gait_frequency", self.gait_frequency) > 0
+        self.obs_scales = dict(GO2_OBS_SCALES, **({"gait_clock": [1.0, 1.0]} if clock else {}))
         self.frame_dim = sum(len(s) for s in self.obs_scales.values())
         self.obs_noise = np.concatenate([GO2_OBS_NOISE.get(k, 0.0) * np.array(s) for k, s in self.obs_scales.items()])
         self.past = np.zeros((n, opts.get("history", self.history) - 1, self.frame_dim))  # newest first

@@ -77,7 +77,8 @@ def main():
         sys.exit(f"error: --policy {a.policy} is a policy for {meta.get('env')}, not a Go2")
     torch.set_num_threads(1)
     try:
-        env = envs.make(a.task, num_envs=a.envs, seed=a.seed, **{**kwargs, "history": meta.get("obs_history", 1), "gait_frequency": meta.get("gait_frequency", 0.0),
+        own = {"history": meta.get("obs_history", 1), "gait_frequency": meta.get("gait_frequency", 0.0)}
+        env = envs.make(a.task, num_envs=a.envs, seed=a.seed, **{**kwargs, **own,
                         "command_resample_steps": 10**9, "max_episode_steps": 10**9})
     except (TypeError, ValueError) as e:
         sys.exit(f"error: --env-kwargs: {e}")
