@@ -1122,6 +1122,9 @@ class Go2(MujocoVecEnv):
     # mujoco_playground Go1/Go2 joystick command_config.b: the chance that each of vx, vy, yaw rate keeps its draw
     # (else 0), so pure forward, sideways and turning commands, as a joystick gives them, are frequent.
     command_nonzero_prob = (1.0, 1.0, 1.0)
+    # vx drawn from [0, command_range[0]] instead of +-: a task walked forward only, as the deploy loop's stairs
+    # check and the parkour recipes (Cheng et al., Extreme Parkour: forward commands only) ask of it.
+    forward_commands = False
     spawn_height = 0.36  # legged_gym: 0.42, from where 40% of robots land kneeling at kp 20 (0.36: 26%)
     max_roll, max_pitch = 0.8, 1.0
     push_interval_steps, push_velocity = 750, 1.0
@@ -1333,6 +1336,8 @@ class Go2(MujocoVecEnv):
         cmd = self.rng.uniform(-1, 1, (n, 3)) * self.command_range
         if min(self.command_nonzero_prob) < 1:
             cmd *= self.rng.random((n, 3)) < self.command_nonzero_prob
+        if self.forward_commands:
+            cmd[:, 0] = np.abs(cmd[:, 0])
         cmd[np.linalg.norm(cmd[:, :2], axis=1) < 0.2, :2] = 0.0  # legged_gym: tiny xy commands are zero
         cmd[self.rng.random(n) < self.zero_command_prob] = 0.0
         self.commands[rows] = cmd

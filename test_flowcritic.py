@@ -1367,6 +1367,16 @@ def test_go2_command_nonzero_prob_zeroes_each_axis_at_its_rate():
     assert (full.commands[:, 2] == 0).mean() == 0
 
 
+def test_go2_forward_commands_never_walk_backward():
+    both = _go2_make("Go2", 2000, zero_command_prob=0.0)
+    both.reset()
+    fwd = _go2_make("Go2", 2000, zero_command_prob=0.0, forward_commands=True)
+    fwd.reset()
+    assert (both.commands[:, 0] < -0.2).mean() > 0.3  # off: ~40 % walk backward faster than 0.2
+    assert (fwd.commands[:, 0] >= 0).all() and (fwd.commands[:, 0] > 0.5).mean() > 0.4  # on: the same draws, |vx|
+    np.testing.assert_array_equal(np.abs(fwd.commands[:, 1:]), np.abs(both.commands[:, 1:]))
+
+
 def test_go2_heading_command_steers_to_the_drawn_heading():
     env = _go2_make("Go2", 64, heading_command=True, zero_command_prob=0.3, command_resample_steps=3)
     env.reset()
