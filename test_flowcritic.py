@@ -235,20 +235,74 @@ def test_flow_field_fits_bimodal_return_distribution_better_than_gaussian():
     assert (z32.std(-1) - z16.std(-1)).abs().mean() < tol
 
 
+# Programs run as `python program argv...` would, each in a child forked from one process that has already
+# imported their slow modules: a short run is mostly the program's start (importing torch takes 2-6 s of a
+# core). The child runs the file as __main__ in its own folder, environment and argv, its stdout and stderr
+# (file descriptors: C-level writes count too) in files, and exits as the interpreter would (SystemExit's code,
+# or the traceback and 1; killed by SIGALRM past its timeout). Each stdin line is a JSON list of cases
+# [program, argv, cwd, env, stdout file, stderr file, timeout s]; it answers one line, their exit codes, running
+# as many at once as there are cores. No torch op runs before the fork, so each child starts its own threads.
+_FORKED_MAIN = r"""
+import json, os, runpy, signal, sys, traceback
+import gymnasium, mujoco, numpy, torch
+
+def child(program, argv, cwd, env, out, err, timeout):
+    os.chdir(cwd)
+    os.environ.clear(), os.environ.update(env)
+    for fd, path in ((1, out), (2, err)):
+        os.dup2(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
+    sys.argv, sys.path[0], code = [program, *argv], os.path.dirname(program), 0
+    signal.alarm(timeout)
+    try:
+        runpy.run_path(program, run_name="__main__")
+    except SystemExit as e:
+        code = e.code if e.code is None or isinstance(e.code, int) else (print(e.code, file=sys.stderr), 1)[1]
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    sys.stdout.flush(), sys.stderr.flush()
+    os._exit(code or 0)
+
+for line in sys.stdin:
+    cases, codes, running = json.loads(line), {}, {}
+    for i, case in enumerate(cases + [None] * (os.cpu_count() or 1)):
+        if running and (case is None or len(running) >= (os.cpu_count() or 1)):
+            pid, status = os.wait()
+            codes[running.pop(pid)] = os.waitstatus_to_exitcode(status)
+        if case is not None:
+            pid = os.fork()
+            if not pid:
+                child(*case)
+            running[pid] = i
+    print(json.dumps([codes[i] for i in range(len(cases))]), flush=True)
+"""
+_forked = []
+
+
+def _run_forked(cases, timeout=300):
+    """[(program, argv, cwd, env)] -> [CompletedProcess], run at once by _FORKED_MAIN's process."""
+    import tempfile
+
+    if not _forked:
+        _forked.append(_sp.Popen([_sys.executable, "-c", _FORKED_MAIN], stdin=_sp.PIPE, stdout=_sp.PIPE, text=True))
+    server = _forked[0]
+    with tempfile.TemporaryDirectory() as logs:
+        io = [(_os.path.join(logs, f"{i}.out"), _os.path.join(logs, f"{i}.err")) for i in range(len(cases))]
+        server.stdin.write(_json.dumps([[str(prog), list(argv), str(cwd), dict(env), out, err, timeout]
+                                        for (prog, argv, cwd, env), (out, err) in zip(cases, io)]) + "\n")
+        server.stdin.flush()
+        codes = _json.loads(server.stdout.readline())
+        return [_sp.CompletedProcess([prog, *argv], code, open(out).read(), open(err).read())
+                for (prog, argv, _, _), code, (out, err) in zip(cases, codes, io)]
+
+
+def _python(program, *argv, cwd=ROOT, env=None, timeout=300):
+    """`python program argv...` in cwd, by _run_forked."""
+    return _run_forked([(program, argv, cwd, _os.environ if env is None else env)], timeout)[0]
+
+
 def _run(*argv, timeout=300):
-    return _sp.run([_sys.executable, _os.path.join(ROOT, "flowcritic.py"), *argv], capture_output=True,
-                   text=True, timeout=timeout, cwd=ROOT)
-
-
-@pytest.mark.parametrize("argv", [
-    ["--env", "NoSuchEnv"], ["--critic", "nope"], ["--n-samples", "1"], ["--trunc-m", "10"],
-    ["--num-envs", "0"], ["--num-envs", "3", "--num-steps", "3"], ["--resume", "/nonexistent.pt"],
-])
-def test_bad_input_fails_fast_with_one_line(argv):
-    p = _run(*argv, timeout=60)
-    assert p.returncode != 0
-    assert "Traceback" not in p.stderr and p.stderr.strip().startswith("error:"), p.stderr
-    assert len(p.stderr.strip().splitlines()) == 1
+    return _python(_os.path.join(ROOT, "flowcritic.py"), *argv, timeout=timeout)
 
 
 def test_corrupt_resume_file_is_refused(tmp_path):
@@ -1507,8 +1561,6 @@ def test_go2_clutter_curriculum_sinks_obstacles_by_level_and_moves_levels_by_the
 import functools as _dfunctools
 import json as _dj
 import pathlib as _dpath
-import subprocess as _dsp
-import sys as _dsys
 
 import mujoco as _dmj
 
@@ -1516,7 +1568,7 @@ import flowcritic as _dfc
 import go2_deploy
 
 _DROOT = _dpath.Path(__file__).resolve().parent
-_DEPLOY = [_dsys.executable, str(_DROOT / "go2_deploy.py")]
+_DEPLOY = str(_DROOT / "go2_deploy.py")
 
 
 def _go2_task():
@@ -1672,7 +1724,7 @@ def test_deploy_maps_actuators_and_imu_by_name_not_index(tmp_path):
 def test_deploy_two_second_run_emits_json(tmp_path):
     policy = _DROOT / "assets/go2/policy.pt"
     policy = str(policy) if policy.exists() else _untrained_policy(tmp_path / "policy.pt")
-    p = _dsp.run([*_DEPLOY, "--policy", policy, "--duration", "2"], capture_output=True, text=True, timeout=120)
+    p = _python(_DEPLOY, "--policy", policy, "--duration", "2")
     assert p.returncode == 0, p.stderr
     out = _dj.loads(p.stdout.strip().splitlines()[-1])
     assert set(out) == {"fell", "sim_s", "terrain", "segments", "inference_ms_p50", "inference_ms_p99", "overruns",
@@ -1748,7 +1800,7 @@ def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
 
 def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad_input():
     script = _gos.path.join(_gos.path.dirname(_gos.path.abspath(__file__)), "results", "go2_tracking.py")
-    run = lambda *a: _sp.run([_sys.executable, script, *a], capture_output=True, text=True, timeout=300)
+    run = lambda *a: _python(script, *a)
     ok = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--split", "contact_softness",
              "--action-noise", "0.24")  # the exploration noise of its training
     assert ok.returncode == 0, ok.stderr
@@ -1787,7 +1839,7 @@ def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
                       ("missing.pt", "not found"), ("ant.pt", "trained on 'Ant', not on a Go2 task")]:
         with pytest.raises(go2_deploy.DeployError, match=msg):
             go2_deploy.load_policy(str(tmp_path / name))
-    p = _dsp.run([*_DEPLOY, "--policy", str(tmp_path / "obs48.pt")], capture_output=True, text=True, timeout=120)
+    p = _python(_DEPLOY, "--policy", str(tmp_path / "obs48.pt"))
     assert p.returncode != 0 and p.stdout == "", p.stdout
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
     assert p.stderr.startswith("error: policy")
@@ -1805,7 +1857,7 @@ def test_deploy_refuses_bad_mjcf(tmp_path):
                      ("missing.xml", "cannot load MJCF"), ("scene.xml", "not a torque motor")]:
         with pytest.raises(go2_deploy.DeployError, match=msg):
             go2_deploy.run(go2_deploy.Args(policy=policy, xml=str(tmp_path / xml), duration=0.1))
-    p = _dsp.run([*_DEPLOY, "--policy", policy, "--xml", str(tmp_path / "broken.xml")], capture_output=True, text=True)
+    p = _python(_DEPLOY, "--policy", policy, "--xml", str(tmp_path / "broken.xml"))
     assert p.returncode != 0 and "Traceback" not in p.stderr
     assert p.stderr.startswith("error: cannot load MJCF")
 
@@ -1829,14 +1881,11 @@ def test_toy_quick_run_reports_what_it_computes_and_shows_the_known_structure(tm
     import json
     import math
     import os
-    import subprocess
-    import sys
 
     import toy
 
     root = os.path.dirname(os.path.abspath(__file__))
-    proc = subprocess.run([sys.executable, os.path.join(root, "toy.py"), "--quick", "--out", str(tmp_path)],
-                          cwd=root, capture_output=True, text=True, timeout=300)
+    proc = _python(os.path.join(root, "toy.py"), "--quick", "--out", str(tmp_path), cwd=root)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (tmp_path / "toy.png").stat().st_size > 10_000
     result = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -1945,6 +1994,13 @@ BAD_CLI = [
     ("toy.py", ["--quick", "--out", "{tmp}"]),  # holds toy.png
     ("toy.py", ["--out", "{inputs}/notes.txt/figures"]),
     ("toy.py", ["--steps", "many"]),
+    ("flowcritic.py", ["--env", "NoSuchEnv"]),
+    ("flowcritic.py", ["--critic", "nope"]),
+    ("flowcritic.py", ["--n-samples", "1"]),
+    ("flowcritic.py", ["--trunc-m", "10"]),
+    ("flowcritic.py", ["--num-envs", "0"]),
+    ("flowcritic.py", ["--num-envs", "3", "--num-steps", "3"]),  # a batch that the minibatches cannot split
+    ("flowcritic.py", ["--resume", "/nonexistent.pt"]),
     ("flowcritic.py", ["--num-envs", "abc"]),
     ("flowcritic.py", ["--learning-rate", "nan"]),
     ("flowcritic.py", ["--gamma", "1.5"]),
@@ -1997,29 +2053,22 @@ def _snapshot(*folders):
 
 @pytest.fixture(scope="module")
 def _bad_cli_runs(tmp_path_factory, _bad_inputs):
-    """Every BAD_CLI case, each in its own folder, as many at once as there are cores: a refused run is mostly
-    the program's start (importing torch, 2-6 s of one core), so run one after another they took half the file's
-    time. -> for each case (its folder, the folder's files before, the finished process), and whether the shared
-    inputs and assets/ were left untouched by all of them."""
-    from concurrent.futures import ThreadPoolExecutor
-
+    """Every BAD_CLI case, each in its own folder, all at once (_run_forked). -> for each case (its folder, the
+    folder's files before, the finished process), and whether the shared inputs and assets/ were left untouched
+    by all of them."""
     assets = _DROOT / "assets"
     shared = lambda: (_snapshot(_bad_inputs), {p: p.stat().st_mtime_ns for p in assets.rglob("*")})
     env = {k: v for k, v in _gos.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-
-    def run(case):
-        program, argv = case
+    folders, cases = [], []
+    for program, argv in BAD_CLI:
         tmp = tmp_path_factory.mktemp("bad_cli")
         (tmp / "existing.mp4").write_bytes(b"an earlier recording")
         (tmp / "toy.png").write_bytes(b"an earlier figure")
         argv = [a.replace("{tmp}", str(tmp)).replace("{inputs}", str(_bad_inputs)) for a in argv]
-        before = _snapshot(tmp)
-        return tmp, before, _dsp.run([_dsys.executable, str(_DROOT / program), *argv], cwd=tmp, env=env,
-                                     capture_output=True, text=True, timeout=300)
-
+        folders.append((tmp, _snapshot(tmp)))
+        cases.append((_DROOT / program, argv, tmp, env))
     shared_before = shared()
-    with ThreadPoolExecutor(_gos.cpu_count() or 1) as pool:
-        runs = list(pool.map(run, BAD_CLI))
+    runs = [(tmp, before, p) for (tmp, before), p in zip(folders, _run_forked(cases))]
     return runs, shared() == shared_before
 
 
@@ -2041,15 +2090,15 @@ def test_distribution_script_runs_and_keeps_its_outputs(tmp_path):
 
     run = tmp_path / "run"
     assert _run(*TINY, "--total-timesteps", "256", "--run-dir", str(run)).returncode == 0
-    cmd = [_sys.executable, _os.path.join(ROOT, "results", "distribution.py"), "--ckpt", str(run / "checkpoint.pt"),
+    cmd = [_os.path.join(ROOT, "results", "distribution.py"), "--ckpt", str(run / "checkpoint.pt"),
            "--states", "4", "--rollouts", "2", "--horizon", "8", "--samples", "16", "--out", str(tmp_path)]
-    p = _sp.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, env={**_os.environ, "MPLBACKEND": "Agg"})
+    p = _python(*cmd, env={**_os.environ, "MPLBACKEND": "Agg"})
     assert p.returncode == 0, p.stderr[-2000:]
     outputs = [tmp_path / f"distribution_Hopper.{ext}" for ext in ("png", "json")]
     printed, saved = json.loads(p.stdout.strip().splitlines()[-1]), json.loads(outputs[1].read_text())
     assert printed.keys() == saved.keys() and (saved["env"], saved["states"], saved["samples"]) == ("Hopper", 4, 16)
     assert outputs[0].stat().st_size > 10_000
     before = [f.read_bytes() for f in outputs]
-    again = _sp.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    again = _python(*cmd)
     assert again.returncode == 1 and again.stderr.startswith("error: ") and len(again.stderr.splitlines()) == 1
     assert "--overwrite" in again.stderr and [f.read_bytes() for f in outputs] == before
