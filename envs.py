@@ -1529,8 +1529,8 @@ class Go2Stairs(Go2):
 
     xml = os.path.join(GO2_ASSETS, "scene_stairs.xml")
     heading_command = True  # as legged_gym on rough terrain: a yaw-rate command walks circles inside the pit
-    init_max_level = 3
-    # legged_gym terrain.curriculum: False keeps every env on its first level (drawn from 0 .. init_max_level),
+    init_min_level, init_max_level = 0, 3  # the first level of each env: uniform in init_min_level .. init_max_level
+    # legged_gym terrain.curriculum: False keeps every env on its first level,
     # so the hard rises stay in the batch instead of the robots that fail them moving down to the easy ones.
     curriculum = True
     _curriculum = ("level",)
@@ -1538,7 +1538,8 @@ class Go2Stairs(Go2):
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
         super().__init__(num_envs, seed=seed, device=device, **options)
-        self.level = np.random.default_rng(seed + 1).integers(0, self.init_max_level + 1, num_envs)
+        rng = np.random.default_rng(seed + 1)
+        self.level = rng.integers(self.init_min_level, self.init_max_level + 1, num_envs)
 
     @classmethod
     def check_args(cls, num_envs, seed=0, device="cpu", **options):
@@ -1546,6 +1547,10 @@ class Go2Stairs(Go2):
         if not 0 <= options.get("init_max_level", cls.init_max_level) < STAIRS_LEVELS:
             raise ValueError(f"Go2Stairs: init_max_level must be in [0, {STAIRS_LEVELS - 1}], "
                              f"got {options['init_max_level']}")
+        low, high = (options.get(k, getattr(cls, k)) for k in ("init_min_level", "init_max_level"))
+        if not 0 <= low <= high:
+            raise ValueError(f"Go2Stairs: init_min_level must be in [0, init_max_level], "
+                             f"got {options['init_min_level']}")
         return options
 
     def load_model(self):

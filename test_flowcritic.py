@@ -948,6 +948,7 @@ BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
     ("Go2", 2, {"foot_height_target": -0.1}, "foot_height_target must be a finite number > 0, got -0.1"),
     ("Go2", 2, {"command_nonzero_prob": [1.0, 0.5, 1.5]}, r"command_nonzero_prob must be 3 probabilities in \[0, 1\]"),
     ("Go2Stairs", 2, {"init_max_level": 10}, r"init_max_level must be in \[0, 9\]"),
+    ("Go2Stairs", 2, {"init_min_level": 4}, r"init_min_level must be in \[0, init_max_level\]"),
     ("Hopper", 2, {"healthy_z_range": [0.7]}, "healthy_z_range must be 2 numbers"),
     ("Hopper", 2, {"step": 1}, "unknown option step"),  # a method is not an option
     ("Hopper", 2, {"xml": "/nonexistent.xml"}, "is not a file"),
@@ -1463,6 +1464,8 @@ def test_go2_stairs_builds_and_steps():
     env.reset()
     np.testing.assert_allclose(env.qpos[:, 0], env.level * _genvs.STAIRS_TILE)
     assert np.all(_go2_make("Go2Stairs", 4, init_max_level=0).level == 0)
+    high = _go2_make("Go2Stairs", 64, init_min_level=6, init_max_level=9).level
+    assert high.min() == 6 and high.max() == 9
     for _ in range(10):
         obs, r, term, trunc, info = env.step(torch.randn(4, 12) * 0.3)
         assert torch.isfinite(env.critic_obs()).all()
