@@ -237,43 +237,44 @@ def test_flow_field_fits_bimodal_return_distribution_better_than_gaussian():
 
 # Programs run as `python program argv...` would, each in a child forked from one process that has already
 # imported their slow modules: a short run is mostly the program's start (importing torch takes 2-6 s of a
-# core). The child runs the file as __main__ in its own folder, environment and argv, its stdout and stderr
-# (file descriptors: C-level writes count too) in files, and exits as the interpreter would (SystemExit's code,
-# or the traceback and 1; killed by SIGALRM past its timeout). Each stdin line is a JSON list of cases
-# [program, argv, cwd, env, stdout file, stderr file, timeout s]; it answers one line, their exit codes, running
-# as many at once as there are cores. No torch op runs before the fork, so each child starts its own threads.
+# core). The child runs the file as __main__ in its own folder, environment and argv, with its stdout and
+# stderr (file descriptors: C-level writes count too) in files, and leaves by the interpreter's own exit
+# (SystemExit's code, or a traceback and 1; atexit handlers run), or is killed by SIGALRM past its timeout.
+# Input: one line per batch, a JSON list of [program, argv, cwd, env, stdout file, stderr file, timeout s];
+# output: one line, their exit codes. A batch runs as many at once as there are cores. No torch op runs
+# before the fork, so each child starts its own threads.
 _FORKED_MAIN = r"""
-import json, os, runpy, signal, sys, traceback
+import json, os, runpy, signal, sys
 import gymnasium, mujoco, numpy, torch
 
 def child(program, argv, cwd, env, out, err, timeout):
     os.chdir(cwd)
-    os.environ.clear(), os.environ.update(env)
+    os.environ.clear()
+    os.environ.update(env)
+    os.dup2(os.open(os.devnull, os.O_RDONLY), 0)  # not this process's input, the list of cases
     for fd, path in ((1, out), (2, err)):
         os.dup2(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
-    sys.argv, sys.path[0], code = [program, *argv], os.path.dirname(program), 0
+    sys.argv, sys.path[0] = [program, *argv], os.path.dirname(program)
     signal.alarm(timeout)
-    try:
-        runpy.run_path(program, run_name="__main__")
-    except SystemExit as e:
-        code = e.code if e.code is None or isinstance(e.code, int) else (print(e.code, file=sys.stderr), 1)[1]
-    except BaseException:
-        traceback.print_exc()
-        code = 1
-    sys.stdout.flush(), sys.stderr.flush()
-    os._exit(code or 0)
+    runpy.run_path(program, run_name="__main__")
+    sys.exit(0)  # never back into the loop below
+
+running = {}
+def reap(codes):
+    pid, status = os.wait()
+    codes[running.pop(pid)] = os.waitstatus_to_exitcode(status)
 
 for line in sys.stdin:
-    cases, codes, running = json.loads(line), {}, {}
-    for i, case in enumerate(cases + [None] * (os.cpu_count() or 1)):
-        if running and (case is None or len(running) >= (os.cpu_count() or 1)):
-            pid, status = os.wait()
-            codes[running.pop(pid)] = os.waitstatus_to_exitcode(status)
-        if case is not None:
-            pid = os.fork()
-            if not pid:
-                child(*case)
-            running[pid] = i
+    cases, codes = json.loads(line), {}
+    for i, case in enumerate(cases):
+        if len(running) >= (os.cpu_count() or 1):
+            reap(codes)
+        pid = os.fork()
+        if not pid:
+            child(*case)
+        running[pid] = i
+    while running:
+        reap(codes)
     print(json.dumps([codes[i] for i in range(len(cases))]), flush=True)
 """
 _forked = []
