@@ -238,13 +238,14 @@ def test_flow_field_fits_bimodal_return_distribution_better_than_gaussian():
 # Programs run as `python program argv...` would, each in a child forked from one process that has already
 # imported their slow modules: a short run is mostly the program's start (importing torch takes 2-6 s of a
 # core). The child runs the file as __main__ in its own folder, environment and argv, with its stdout and
-# stderr (file descriptors: C-level writes count too) in files, and leaves by the interpreter's own exit
-# (SystemExit's code, or a traceback and 1; atexit handlers run), or is killed by SIGALRM past its timeout.
+# stderr (file descriptors: C-level writes count too) in files, and exits with the interpreter's code
+# (SystemExit's, or 1 after a traceback) once the atexit handlers have run, skipping only the interpreter's
+# teardown of its modules (~1 s with torch loaded); SIGALRM kills it past its timeout.
 # Input: one line per batch, a JSON list of [program, argv, cwd, env, stdout file, stderr file, timeout s];
 # output: one line, their exit codes. A batch runs as many at once as there are cores. No torch op runs
 # before the fork, so each child starts its own threads.
 _FORKED_MAIN = r"""
-import json, os, runpy, signal, sys
+import atexit, json, os, runpy, signal, sys, traceback
 import gymnasium, mujoco, numpy, torch
 
 def child(program, argv, cwd, env, out, err, timeout):
@@ -256,8 +257,20 @@ def child(program, argv, cwd, env, out, err, timeout):
         os.dup2(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
     sys.argv, sys.path[0] = [program, *argv], os.path.dirname(program)
     signal.alarm(timeout)
-    runpy.run_path(program, run_name="__main__")
-    sys.exit(0)  # never back into the loop below
+    try:
+        runpy.run_path(program, run_name="__main__")
+        code = 0
+    except SystemExit as e:  # as the interpreter: None is 0, an int itself, anything else printed and 1
+        code = e.code
+        if not (code is None or isinstance(code, int)):
+            print(code, file=sys.stderr)
+            code = 1
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    atexit._run_exitfuncs()
+    sys.stdout.flush(), sys.stderr.flush()
+    os._exit(code or 0)
 
 running = {}
 def reap(codes):
