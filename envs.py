@@ -1544,10 +1544,9 @@ class Go2Stairs(Go2):
     @classmethod
     def check_args(cls, num_envs, seed=0, device="cpu", **options):
         options = super().check_args(num_envs, seed, device, **options)
-        if not 0 <= options.get("init_max_level", cls.init_max_level) < STAIRS_LEVELS:
-            raise ValueError(f"Go2Stairs: init_max_level must be in [0, {STAIRS_LEVELS - 1}], "
-                             f"got {options['init_max_level']}")
         low, high = (options.get(k, getattr(cls, k)) for k in ("init_min_level", "init_max_level"))
+        if not 0 <= high < STAIRS_LEVELS:
+            raise ValueError(f"Go2Stairs: init_max_level must be in [0, {STAIRS_LEVELS - 1}], got {high}")
         if not 0 <= low <= high:
             raise ValueError(f"Go2Stairs: init_min_level must be in [0, init_max_level], "
                              f"got {options['init_min_level']}")

@@ -9,6 +9,7 @@ import torch
 
 # ===================================================================== flowcritic.py (core)
 import copy
+import functools
 import json as _json
 import os as _os
 import subprocess as _sp
@@ -290,16 +291,18 @@ for line in sys.stdin:
         reap(codes)
     print(json.dumps([codes[i] for i in range(len(cases))]), flush=True)
 """
-_forked = []
+
+
+@functools.cache
+def _forked_main():
+    return _sp.Popen([_sys.executable, "-c", _FORKED_MAIN], stdin=_sp.PIPE, stdout=_sp.PIPE, text=True)
 
 
 def _run_forked(cases, timeout=300):
     """[(program, argv, cwd, env)] -> [CompletedProcess], run at once by _FORKED_MAIN's process."""
     import tempfile
 
-    if not _forked:
-        _forked.append(_sp.Popen([_sys.executable, "-c", _FORKED_MAIN], stdin=_sp.PIPE, stdout=_sp.PIPE, text=True))
-    server = _forked[0]
+    server = _forked_main()
     with tempfile.TemporaryDirectory() as logs:
         io = [(_os.path.join(logs, f"{i}.out"), _os.path.join(logs, f"{i}.err")) for i in range(len(cases))]
         server.stdin.write(_json.dumps([[str(prog), list(argv), str(cwd), dict(env), out, err, timeout]
