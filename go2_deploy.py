@@ -653,7 +653,8 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
         writer, renderer = open_recorder(model, args.record, fps=1 / (frame_every * control_dt))
         camera = mujoco.MjvCamera()
         camera.type, camera.trackbodyid = mujoco.mjtCamera.mjCAMERA_TRACKING, robot.base
-        camera.distance, camera.elevation, camera.azimuth = 1.6, -20.0, 135.0
+        # from behind and above; on stairs from the side, where the feet meet the risers
+        camera.distance, camera.elevation, camera.azimuth = (1.3, -5.0, 90.0) if step_under else (1.6, -20.0, 135.0)
 
     say(f"policy  {args.policy}  (env {meta.get('env')}, critic {meta.get('critic')}, "
         f"step {meta.get('global_step')}, obs {meta['obs_dim']}, act {meta['act_dim']})")
