@@ -1042,11 +1042,12 @@ def gait_stance(phase):
     return gait_feet_phase(phase) < 0.5
 
 
-def gait_swing_height(phase, apex):
-    """[N, 4]: each foot's swing-height reference, walk-these-ways' triangle (0 at lift-off and touchdown, apex
-    at mid-swing), 0 in stance."""
+def gait_swing_height(phase, apex, hold=0.0):
+    """[N, 4]: each foot's swing-height reference, 0 in stance: walk-these-ways' triangle (0 at lift-off and
+    touchdown, apex at mid-swing), or with hold > 0 a trapezoid that holds the apex over that share of the swing
+    around its middle (the foot carried high while it travels forward, as over a riser)."""
     s = np.clip(gait_feet_phase(phase) * 2 - 1, 0, 1)  # swing progress 0..1 (0 in stance)
-    return apex * (1 - np.abs(2 * s - 1)) * (s > 0)
+    return apex * np.minimum(1, (1 - np.abs(2 * s - 1)) / (1 - hold)) * (s > 0)
 
 
 def reward_gait_contact(contact, phase, cmd):
@@ -1055,9 +1056,9 @@ def reward_gait_contact(contact, phase, cmd):
     return np.mean(contact == gait_stance(phase), 1) * (np.linalg.norm(cmd, axis=1) >= 0.01)
 
 
-def reward_gait_swing_height(foot_height, phase, cmd, apex):
+def reward_gait_swing_height(foot_height, phase, cmd, apex, hold=0.0):
     # walk-these-ways feet_clearance_cmd_linear: (reference - foot height)^2 over the feet the clock has in swing.
-    cost = np.sum((foot_height - gait_swing_height(phase, apex)) ** 2 * ~gait_stance(phase), 1)
+    cost = np.sum((foot_height - gait_swing_height(phase, apex, hold)) ** 2 * ~gait_stance(phase), 1)
     return cost * (np.linalg.norm(cmd, axis=1) >= 0.01)
 
 
@@ -1108,6 +1109,9 @@ class Go2(MujocoVecEnv):
     tracking_sigma = 0.25  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
     # m: feet_height's swing peak and feet_clearance's height (playground Go1 max_foot_height), gait_swing_height's apex
     foot_height_target = 0.1
+    # gait_swing_height's reference: the share of each swing held at foot_height_target (0: the triangle).
+    # Ours: the triangle lets a swing cross a riser on its way down; a blind policy's hind feet stopped at 15 cm ones.
+    gait_swing_hold = 0.0
     # feet_air_time pays (air time - this) at each touchdown: legged_gym 0.5 s, mujoco_playground Go1/Go2 0.1 s.
     # At 0.5 s short swings (the shipped policy's average ~0.12 s) are charged at every step; standing never is.
     feet_air_time_target = 0.5
@@ -1144,6 +1148,8 @@ class Go2(MujocoVecEnv):
         if not 0 <= options.get("gait_frequency", cls.gait_frequency) < np.inf:
             raise ValueError(f"{cls.__name__}: gait_frequency must be a finite number >= 0 (0: no clock), "
                              f"got {options['gait_frequency']}")
+        if not 0 <= options.get("gait_swing_hold", cls.gait_swing_hold) < 1:
+            raise ValueError(f"{cls.__name__}: gait_swing_hold must be in [0, 1), got {options['gait_swing_hold']}")
         if not 0 <= options.get("randomize_corner_prob", cls.randomize_corner_prob) <= 1:
             raise ValueError(f"{cls.__name__}: randomize_corner_prob must be in [0, 1], "
                              f"got {options['randomize_corner_prob']}")
@@ -1376,7 +1382,7 @@ class Go2(MujocoVecEnv):
             "stand_still": reward_stand_still(q, GO2_DEFAULT_Q, cmd),
             "gait_contact": reward_gait_contact(self.foot_contacts, self.gait_phase, cmd),
             "gait_swing_height": 0.0 if not self.reward_scales["gait_swing_height"] else reward_gait_swing_height(
-                self.foot_height, self.gait_phase, cmd, self.foot_height_target),
+                self.foot_height, self.gait_phase, cmd, self.foot_height_target, self.gait_swing_hold),
             "base_height": reward_base_height(self.qpos[:, 2] - self.terrain_height(self.qpos[:, :2])),
         }
         terms = {k: self.reward_scales[k] * raw[k] * self.dt for k in self.reward_scales}

@@ -963,6 +963,7 @@ BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
     ("Go2", 2, {"tracking_sigma": 0}, "tracking_sigma must be a finite number > 0, got 0.0"),
     ("Go2", 2, {"tracking_sigma": float("inf")}, "tracking_sigma must be a finite number > 0, got inf"),
     ("Go2", 2, {"foot_height_target": -0.1}, "foot_height_target must be a finite number > 0, got -0.1"),
+    ("Go2", 2, {"gait_swing_hold": 1.0}, r"gait_swing_hold must be in \[0, 1\), got 1.0"),
     ("Go2", 2, {"command_nonzero_prob": [1.0, 0.5, 1.5]}, r"command_nonzero_prob must be 3 probabilities in \[0, 1\]"),
     ("Go2Stairs", 2, {"init_max_level": 10}, r"init_max_level must be in \[0, 9\]"),
     ("Go2Stairs", 2, {"init_min_level": 4}, r"init_min_level must be in \[0, init_max_level\]"),
@@ -1376,10 +1377,11 @@ def test_go2_feet_clearance_pays_the_swing_height_at_every_step():
     assert np.all(env.reward_terms(env.pre_step(), env.last_action)["feet_clearance"] == 0)
 
 
-def test_go2_gait_clock_is_observed_and_scores_the_feet_against_its_trot():
+@pytest.mark.parametrize("hold", [0.0, 0.5])
+def test_go2_gait_clock_is_observed_and_scores_the_feet_against_its_trot(hold):
     f, apex = 2.5, 0.12
     env = _go2_make("Go2Stairs", 6, randomize=True, gait_frequency=f, foot_height_target=apex, history=2,
-                    reward_scales={"gait_contact": 0.3, "gait_swing_height": -20.0})
+                    gait_swing_hold=hold, reward_scales={"gait_contact": 0.3, "gait_swing_height": -20.0})
     assert env.frame_dim == 47 and env.obs_dim == 2 * 47
     assert [t["name"] for t in env.export_metadata()["obs_terms"]][-1] == "gait_clock"
     assert env.export_metadata()["gait_frequency"] == f
@@ -1404,7 +1406,8 @@ def test_go2_gait_clock_is_observed_and_scores_the_feet_against_its_trot():
                 stance = p < 0.5
                 match += contact[foot] == stance
                 if not stance:
-                    ref = apex * (1 - abs(2 * (2 * p - 1) - 1))  # 0 at lift-off and touchdown, apex at mid-swing
+                    tent = 1 - abs(2 * (2 * p - 1) - 1)  # 0 at lift-off and touchdown, 1 at mid-swing
+                    ref = apex * min(1.0, tent / (1 - hold))  # hold > 0: the apex over that share of the swing
                     cost += (height[foot] - ref) ** 2
             moving = i < 3
             np.testing.assert_allclose(terms["gait_contact"][i], 0.3 * match / 4 * moving * env.dt, atol=1e-12)
