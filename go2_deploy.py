@@ -42,6 +42,7 @@ MIN_BASE_HEIGHT = 0.15  # m above the floor
 DAMPING_KD = 1.0  # N*m*s/rad; damping mode is kp = 0 with this kd, as in Unitree's damping mode
 FALL_HOLD_S = 1.0  # keep simulating this long in damping mode after a fall, then stop
 TRANSIENT_S = 1.0  # left out of each command segment's statistics
+HEADING_HOLD_GAIN, HEADING_HOLD_MAX = 0.5, 1.0  # --heading-hold: legged_gym's heading command; Go2's yaw range
 DEFAULT_SCRIPT = (  # ((vx, vy, wz), seconds): walk forward, sideways, turn, stop
     ((0.5, 0.0, 0.0), 6.0),
     ((0.0, 0.4, 0.0), 5.0),
@@ -122,6 +123,10 @@ class Args:
     object with VARIANTS' keys, e.g. '{"damping": 2.0, "foot": {"condim": 6}}'"""
     variants: bool = False
     """run on every held-out model variant and print one table"""
+    heading_hold: bool = False
+    """steer the yaw-rate command to the heading the IMU had at the start, as an operator walking the robot
+    straight would and as Go2Stairs trains (legged_gym's heading command: 0.5 x heading error, clipped to
+    +-HEADING_HOLD_MAX rad/s); with a --cmd whose yaw rate is 0, which the statistics keep as the command"""
 
 
 def lock_memory():
@@ -172,6 +177,8 @@ def check_args(args):
         raise DeployError(f"--rise must be a step height in (0, 0.3] m, got {args.rise}")
     if not 0 <= args.seed < 2**31 or not 1 <= args.trials <= 10000:
         raise DeployError(f"--seed must be in [0, 2^31) and --trials in [1, 10000], got {args.seed} and {args.trials}")
+    if args.heading_hold and (args.cmd is None or args.cmd[2] != 0):
+        raise DeployError("--heading-hold steers the yaw rate: give a --cmd VX VY 0 (a yaw rate of 0)")
     if args.terrain != "stairs" and args.rise != Args.rise:
         raise DeployError(f"--rise is the stairs' step height; add --terrain stairs (got --terrain {args.terrain})")
     if args.terrain == "flat" and (args.seed != Args.seed or args.trials > 1):
@@ -662,7 +669,8 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
         + (f", rise {args.rise:g} m" if args.terrain == "stairs" else "")
         + (f"; variant {variant_name}" if variant_name else ""))
     say(f"rates   physics/PD {args.physics_hz} Hz, policy {1 / control_dt:g} Hz; kp {kp:g}, kd {kd:g}, "
-        f"action scale {action_scale:g}; {'real time' if realtime else 'as fast as possible'}")
+        f"action scale {action_scale:g}; {'real time' if realtime else 'as fast as possible'}"
+        + ("; yaw rate steered to the starting heading" if args.heading_hold else ""))
     say(f"limits  torque hip/thigh/calf {'/'.join(f'{t:g}' for t in robot.torque_limits[:3])} N*m; "
         f"fall at |roll| > {ROLL_LIMIT:g} or |pitch| > {PITCH_LIMIT:g} rad or base < {MIN_BASE_HEIGHT:g} m")
 
@@ -671,6 +679,7 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
     last_action = np.zeros(len(GO2_JOINTS))
     past = None  # the policy's previous observation frames, newest first (metadata obs_history - 1 of them)
     fall, fall_tick, steps_climbed = None, None, 0
+    heading = None  # --heading-hold: the heading to hold, the IMU's at the first tick
     log_tick, log_vel = [], []
     torque_peak, torque_at_limit, torque_steps = 0.0, 0, 0  # |PD torque| / limit before the clip, until a fall
     inference_ms, tick_ms, overruns = [], [], 0
@@ -683,13 +692,19 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
             t_tick = time.perf_counter()
             while tick >= segments[seg][2]:
                 seg += 1
-            command = np.array(segments[seg][0])
+            command = np.array(segments[seg][0], dtype=np.float64)
             for sub in range(decimation):
                 mujoco.mj_step1(model, data)  # kinematics and sensors of the current state
                 q, qdot = robot.encoders(data)
                 if sub == 0:  # control tick: IMU + encoders -> observation -> policy -> joint targets
                     gyro, quat = robot.imu(data)
                     roll, pitch = roll_pitch(quat)
+                    if args.heading_hold:
+                        w, qx, qy, qz = quat
+                        yaw = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+                        heading = yaw if heading is None else heading
+                        error = (heading - yaw + math.pi) % (2 * math.pi) - math.pi
+                        command[2] = np.clip(HEADING_HOLD_GAIN * error, -HEADING_HOLD_MAX, HEADING_HOLD_MAX)
                     x, y = data.qpos[robot.base_qadr:robot.base_qadr + 2]
                     step = step_under(x, y) if step_under else 0
                     height = robot.base_height(data) - step * args.rise * (step_under is not None)
@@ -779,6 +794,8 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
               "torque_at_limit": round(torque_at_limit / torque_steps, 4) if torque_steps else None}
     if step_under:
         result["steps_climbed"] = steps_climbed
+    if args.heading_hold:
+        result["heading_hold"] = True
     return json_safe(result)
 
 
