@@ -5,7 +5,8 @@
     python go2_deploy.py --viewer                        # watch it, paced to the wall clock
     MUJOCO_GL=egl python go2_deploy.py --record go2.mp4  # offscreen video (needs imageio-ffmpeg)
     python go2_deploy.py --terrain clutter --seed 3      # sticks and balls (<= 4 cm) strewn on the floor
-    python go2_deploy.py --terrain stairs --rise 0.15 --cmd 0.5 0 0 --duration 10   # 6 steps up
+    python go2_deploy.py --policy assets/go2/policy_stairs.pt --terrain stairs --rise 0.15 --cmd 0.5 0 0 \
+        --duration 10 --heading-hold                     # 6 steps up, steered to the start's heading
     python go2_deploy.py --variants                      # one table: the script on every held-out model variant
     python go2_deploy.py --terrain clutter --cmd 0.5 0 0 --trials 20   # one table: 20 clutter layouts
 
