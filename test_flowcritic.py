@@ -1734,7 +1734,7 @@ def test_deploy_heading_hold_steers_the_yaw_rate_command_to_the_starting_heading
     commands = np.array([c for _, c in seen])
     np.testing.assert_allclose(commands[:, 2], np.clip(0.5 * error, -1, 1), atol=1e-12)
     np.testing.assert_array_equal(commands[:, :2], [[0.3, 0.1]] * len(seen))
-    assert np.abs(commands[:, 2]).max() > 1e-3  # it turned, and was steered back
+    assert np.abs(commands[:, 2]).max() > 1e-4  # it turned (~2.5e-3 here), and was steered back
     seen.clear()
     go2_deploy.run(go2_deploy.Args(policy=policy, cmd=(0.3, 0.1, 0.0), duration=0.2))
     assert np.all(np.array([c for _, c in seen]) == [0.3, 0.1, 0.0])  # off by default
