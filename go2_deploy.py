@@ -6,7 +6,7 @@
     MUJOCO_GL=egl python go2_deploy.py --record go2.mp4  # offscreen video (needs imageio-ffmpeg)
     python go2_deploy.py --terrain clutter --seed 3      # sticks and balls (<= 4 cm) strewn on the floor
     python go2_deploy.py --policy assets/go2/policy_stairs.pt --terrain stairs --rise 0.15 --cmd 0.5 0 0 \
-        --duration 10 --heading-hold                     # 6 steps up, steered to the start's heading
+        --duration 10 --heading-hold                     # 6 steps up, the heading held from the IMU
     python go2_deploy.py --variants                      # one table: the script on every held-out model variant
     python go2_deploy.py --terrain clutter --cmd 0.5 0 0 --trials 20   # one table: 20 clutter layouts
 
@@ -125,9 +125,10 @@ class Args:
     variants: bool = False
     """run on every held-out model variant and print one table"""
     heading_hold: bool = False
-    """steer the yaw-rate command to the heading the IMU had at the start, as an operator walking the robot
-    straight would and as Go2Stairs trains (legged_gym's heading command: 0.5 x heading error, clipped to
-    +-HEADING_HOLD_MAX rad/s); with a --cmd whose yaw rate is 0, which the statistics keep as the command"""
+    """close a heading loop around the policy from the IMU: the heading to hold starts at the first tick's and
+    advances with the commanded yaw rate, and the yaw-rate command the policy sees is the commanded one plus
+    0.5 x the heading error, clipped to +-HEADING_HOLD_MAX rad/s (legged_gym's heading command, as Go2Stairs
+    trains, with the commanded rate fed forward); the statistics keep scoring the commanded rate"""
 
 
 def lock_memory():
@@ -178,8 +179,6 @@ def check_args(args):
         raise DeployError(f"--rise must be a step height in (0, 0.3] m, got {args.rise}")
     if not 0 <= args.seed < 2**31 or not 1 <= args.trials <= 10000:
         raise DeployError(f"--seed must be in [0, 2^31) and --trials in [1, 10000], got {args.seed} and {args.trials}")
-    if args.heading_hold and (args.cmd is None or args.cmd[2] != 0):
-        raise DeployError("--heading-hold steers the yaw rate: give a --cmd VX VY 0 (a yaw rate of 0)")
     if args.terrain != "stairs" and args.rise != Args.rise:
         raise DeployError(f"--rise is the stairs' step height; add --terrain stairs (got --terrain {args.terrain})")
     if args.terrain == "flat" and (args.seed != Args.seed or args.trials > 1):
@@ -671,7 +670,7 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
         + (f"; variant {variant_name}" if variant_name else ""))
     say(f"rates   physics/PD {args.physics_hz} Hz, policy {1 / control_dt:g} Hz; kp {kp:g}, kd {kd:g}, "
         f"action scale {action_scale:g}; {'real time' if realtime else 'as fast as possible'}"
-        + ("; yaw rate steered to the starting heading" if args.heading_hold else ""))
+        + ("; heading loop on the yaw rate" if args.heading_hold else ""))
     say(f"limits  torque hip/thigh/calf {'/'.join(f'{t:g}' for t in robot.torque_limits[:3])} N*m; "
         f"fall at |roll| > {ROLL_LIMIT:g} or |pitch| > {PITCH_LIMIT:g} rad or base < {MIN_BASE_HEIGHT:g} m")
 
@@ -680,7 +679,7 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
     last_action = np.zeros(len(GO2_JOINTS))
     past = None  # the policy's previous observation frames, newest first (metadata obs_history - 1 of them)
     fall, fall_tick, steps_climbed = None, None, 0
-    heading = None  # --heading-hold: the heading to hold, the IMU's at the first tick
+    heading = None  # --heading-hold: the heading to hold, the IMU's at the first tick, then + commanded rate x dt
     log_tick, log_vel = [], []
     torque_peak, torque_at_limit, torque_steps = 0.0, 0, 0  # |PD torque| / limit before the clip, until a fall
     inference_ms, tick_ms, overruns = [], [], 0
@@ -705,7 +704,8 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
                         yaw = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
                         heading = yaw if heading is None else heading
                         error = (heading - yaw + math.pi) % (2 * math.pi) - math.pi
-                        command[2] = np.clip(HEADING_HOLD_GAIN * error, -HEADING_HOLD_MAX, HEADING_HOLD_MAX)
+                        heading += command[2] * control_dt  # the next tick's
+                        command[2] = np.clip(command[2] + HEADING_HOLD_GAIN * error, -HEADING_HOLD_MAX, HEADING_HOLD_MAX)
                     x, y = data.qpos[robot.base_qadr:robot.base_qadr + 2]
                     step = step_under(x, y) if step_under else 0
                     height = robot.base_height(data) - step * args.rise * (step_under is not None)

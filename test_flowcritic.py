@@ -1718,23 +1718,28 @@ def test_deploy_loop_at_training_rate_reproduces_env_rollout(tmp_path, monkeypat
     np.testing.assert_allclose(np.array(frames)[:, 45:], np.array(env_frames)[:, 45:], atol=1e-6)  # the clock
 
 
-def test_deploy_heading_hold_steers_the_yaw_rate_command_to_the_starting_heading(tmp_path, monkeypatch):
-    """--heading-hold: the command the policy sees has yaw rate 0.5 x (starting heading - heading), clipped to
-    +-1 rad/s (legged_gym's heading command, as Go2Stairs trains), the heading from the IMU's quaternion."""
+def test_deploy_heading_hold_closes_a_heading_loop_on_the_yaw_rate_command(tmp_path, monkeypatch):
+    """--heading-hold: the command the policy sees has yaw rate wz + 0.5 x (held heading - heading), clipped to
+    +-1 rad/s (legged_gym's heading command, as Go2Stairs trains, with the commanded rate fed forward); the held
+    heading is the IMU's (quaternion) at the first tick, advanced by wz x dt each tick."""
     seen, observation = [], go2_deploy.observation
     monkeypatch.setattr(go2_deploy, "observation",
                         lambda meta, gyro, quat, command, *a: seen.append((np.array(quat), np.array(command)))
                         or observation(meta, gyro, quat, command, *a))
     policy = _untrained_policy(tmp_path / "policy.pt", 45, 45, out_gain=10.0)  # actions of ~0.1-1: it turns
-    result = go2_deploy.run(go2_deploy.Args(policy=policy, cmd=(0.3, 0.1, 0.0), duration=2.0, heading_hold=True))
-    assert result["heading_hold"] and result["segments"][0]["cmd"] == [0.3, 0.1, 0.0]  # scored against the command
-    quat = np.array([q for q, _ in seen])
-    yaw = np.arctan2(2 * (quat[:, 0] * quat[:, 3] + quat[:, 1] * quat[:, 2]), 1 - 2 * (quat[:, 2] ** 2 + quat[:, 3] ** 2))
-    error = (yaw[0] - yaw + np.pi) % (2 * np.pi) - np.pi
-    commands = np.array([c for _, c in seen])
-    np.testing.assert_allclose(commands[:, 2], np.clip(0.5 * error, -1, 1), atol=1e-12)
-    np.testing.assert_array_equal(commands[:, :2], [[0.3, 0.1]] * len(seen))
-    assert np.abs(commands[:, 2]).max() > 1e-4  # it turned (~2.5e-3 here), and was steered back
+    for wz in (0.0, 0.3):
+        seen.clear()
+        result = go2_deploy.run(go2_deploy.Args(policy=policy, cmd=(0.3, 0.1, wz), duration=2.0, heading_hold=True))
+        assert result["heading_hold"] and result["segments"][0]["cmd"] == [0.3, 0.1, wz]  # scored against the command
+        quat = np.array([q for q, _ in seen])
+        yaw = np.arctan2(2 * (quat[:, 0] * quat[:, 3] + quat[:, 1] * quat[:, 2]),
+                         1 - 2 * (quat[:, 2] ** 2 + quat[:, 3] ** 2))
+        held = yaw[0] + wz * 0.02 * np.arange(len(seen))  # 50 Hz
+        error = (held - yaw + np.pi) % (2 * np.pi) - np.pi
+        commands = np.array([c for _, c in seen])
+        np.testing.assert_allclose(commands[:, 2], np.clip(wz + 0.5 * error, -1, 1), atol=1e-9)
+        np.testing.assert_array_equal(commands[:, :2], [[0.3, 0.1]] * len(seen))
+        assert np.abs(commands[:, 2] - wz).max() > 1e-4  # it turned off the held heading (~2.5e-3 at wz 0), and was steered
     seen.clear()
     go2_deploy.run(go2_deploy.Args(policy=policy, cmd=(0.3, 0.1, 0.0), duration=0.2))
     assert np.all(np.array([c for _, c in seen]) == [0.3, 0.1, 0.0])  # off by default
@@ -2018,8 +2023,6 @@ BAD_CLI = [
     ("go2_deploy.py", ["--terrain", "clutter", "--trials", "0"]),
     ("go2_deploy.py", ["--trials", "2"]),  # flat ground: two identical runs
     ("go2_deploy.py", ["--rise", "0.15"]),  # not on stairs
-    ("go2_deploy.py", ["--heading-hold"]),  # the default script commands yaw rates itself
-    ("go2_deploy.py", ["--heading-hold", "--cmd", "0.5", "0", "0.3"]),
     ("go2_deploy.py", ["--physics-hz", "1000000000"]),
     ("go2_deploy.py", ["--seed", "-1"]),
     ("go2_deploy.py", ["--variant", "no_such_robot"]),
