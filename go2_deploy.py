@@ -24,6 +24,7 @@ import io
 import json
 import math
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -845,6 +846,7 @@ def run(args):
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # piped into `head`: end quietly, as Unix tools do
     try:
         run(parse_args())
     except DeployError as e:

@@ -2133,6 +2133,20 @@ def test_bad_cli_input_is_refused(case, _bad_cli_runs):
     assert shared_untouched  # nor in the inputs or assets/ (checked once, after every case has run)
 
 
+@pytest.mark.parametrize("program", ["flowcritic.py", "toy.py", "go2_deploy.py"])
+def test_output_into_a_closed_pipe_ends_without_a_traceback(program):
+    """`python X --help | head -1`: the reader gone before the output is written ends the program quietly
+    (SIGPIPE, as Unix tools), not with a BrokenPipeError traceback."""
+    read, write = _os.pipe()
+    _os.close(read)  # the reader is gone before the program writes: every write fails
+    try:
+        p = _sp.run([_sys.executable, str(_DROOT / program), "--help"], stdout=write, stderr=_sp.PIPE, text=True,
+                    timeout=120)
+    finally:
+        _os.close(write)
+    assert "Traceback" not in p.stderr and p.stderr == "", p.stderr[-2000:]
+
+
 def test_distribution_script_runs_and_keeps_its_outputs(tmp_path):
     """results/distribution.py end to end on a tiny flow run: one JSON line with the comparison, the figure
     and JSON written; a second run into the same folder is refused (one line) and leaves both untouched."""

@@ -17,6 +17,7 @@ import importlib.util
 import json
 import math
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -295,6 +296,7 @@ def main(args: Args):
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # piped into `head`: end quietly, as Unix tools do
     try:
         cli_args = parse_args(sys.argv[1:])
     except ValueError as e:
