@@ -40,7 +40,7 @@ import tyro
 PHYSICS_HZ = 1000  # physics and PD rate; the policy rate is 1 / control_dt from the policy metadata
 ROLL_LIMIT = 0.8  # rad; beyond this, or PITCH_LIMIT, or below MIN_BASE_HEIGHT: damping mode (a fall),
 PITCH_LIMIT = 1.0  # the training env's termination limits (unitree_rl_gym)
-MIN_BASE_HEIGHT = 0.15  # m above the floor
+MIN_BASE_HEIGHT = 0.15  # m above the floor; on stairs above the lowest tread under the hips (height_on_stairs)
 DAMPING_KD = 1.0  # N*m*s/rad; damping mode is kp = 0 with this kd, as in Unitree's damping mode
 FALL_HOLD_S = 1.0  # keep simulating this long in damping mode after a fall, then stop
 TRANSIENT_S = 1.0  # left out of each command segment's statistics
@@ -423,6 +423,7 @@ class Go2:
 
         self.collision_geoms = [g for g in range(model.ngeom) if self._on_robot(model, model.geom_bodyid[g])
                                 and (model.geom_contype[g] or model.geom_conaffinity[g])]
+        self.hips = [model.jnt_bodyid[j] for name, j in zip(GO2_JOINTS, joints) if "hip" in name]
         calves = {model.jnt_bodyid[j] for name, j in zip(GO2_JOINTS, joints) if "calf" in name}
         self.feet = [g for g in self.collision_geoms if model.geom_bodyid[g] in calves
                      and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE]
@@ -519,6 +520,13 @@ def command_schedule(args, control_dt):
     if not segments:
         raise DeployError(f"--duration {duration:g} s is shorter than one control period ({control_dt:g} s)")
     return segments
+
+
+def height_on_stairs(robot, data, step_under, rise):
+    """The base's height above the lowest tread under its four hips, for the fall check. Not the tread under
+    the base's centre: walking up, with the centre just past a riser's edge and the hind hips still behind
+    it, the base stands only (standing height - rise) above that tread, 0.10-0.15 m at a 15 cm rise."""
+    return robot.base_height(data) - rise * min(step_under(x, y) for x, y in data.xpos[robot.hips, :2])
 
 
 def open_recorder(model, path, fps):
@@ -709,7 +717,7 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
                         command[2] = np.clip(command[2] + HEADING_HOLD_GAIN * error, -HEADING_HOLD_MAX, HEADING_HOLD_MAX)
                     x, y = data.qpos[robot.base_qadr:robot.base_qadr + 2]
                     step = step_under(x, y) if step_under else 0
-                    height = robot.base_height(data) - step * args.rise * (step_under is not None)
+                    height = height_on_stairs(robot, data, step_under, args.rise) if step_under else robot.base_height(data)
                     if fall is None and data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
                         fall, fall_tick = "the simulation became unstable", tick
                     elif fall is None and (abs(roll) > ROLL_LIMIT or abs(pitch) > PITCH_LIMIT):

@@ -1815,6 +1815,25 @@ def test_deploy_terrains_build_and_step(tmp_path):
         assert result["sim_s"] == pytest.approx(0.5)
 
 
+def test_deploy_stairs_fall_height_is_measured_from_the_lowest_tread_under_the_hips(tmp_path):
+    """The fall check's base height on stairs: above the lowest tread under the four hips, not the tread under
+    the base's centre, which with the centre just past a riser reads a walking robot as fallen."""
+    args = _deploy_args(tmp_path, terrain="stairs", rise=0.15, cmd=(0.5, 0.0, 0.0), duration=0.5)
+    model, step_under = go2_deploy.build_scene(args, seed=1)
+    robot, data = go2_deploy.Go2(model, [23.7, 23.7, 35.55] * 4), _dmj.MjData(model)
+    first = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0][1]  # the first step, after the floor
+    riser = model.geom_pos[first, 0] - model.geom_size[first, 0]
+    heights = []
+    for x, yaw in ((riser + 5 * go2_deploy.STAIRS_TREAD + 0.05, 0.0),  # centre over the platform, hind hips tread 5
+                   (riser + 5 * go2_deploy.STAIRS_TREAD + 0.05, np.pi),  # the same facing back: front hips behind
+                   (riser + 5 * go2_deploy.STAIRS_TREAD + 1.0, 0.3),  # all four over the platform
+                   (riser - 0.5, 0.0)):  # before the stairs
+        data.qpos[robot.base_qadr:robot.base_qadr + 7] = [x, 0.0, 1.0, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        _dmj.mj_forward(model, data)
+        heights.append((step_under(x, 0.0), go2_deploy.height_on_stairs(robot, data, step_under, 0.15)))
+    np.testing.assert_allclose(heights, [(6, 1.0 - 5 * 0.15), (6, 1.0 - 5 * 0.15), (6, 1.0 - 6 * 0.15), (0, 1.0)])
+
+
 def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
     base = go2_deploy.build_scene(_deploy_args(tmp_path), 0)[0]
     robot = go2_deploy.Go2(base, [23.7, 23.7, 35.55] * 4)
