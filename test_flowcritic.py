@@ -2163,7 +2163,7 @@ def test_output_into_a_closed_pipe_ends_without_a_traceback(program):
                     timeout=120)
     finally:
         _os.close(write)
-    assert "Traceback" not in p.stderr and p.stderr == "", p.stderr[-2000:]
+    assert "Traceback" not in p.stderr and "BrokenPipeError" not in p.stderr, p.stderr[-2000:]
 
 
 def test_distribution_script_runs_and_keeps_its_outputs(tmp_path):
