@@ -17,6 +17,7 @@ import copy
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -106,6 +107,9 @@ class Args:
     """torch CPU threads (0: all cores)"""
     checkpoint_every: int = 50
     """write a checkpoint every this many iterations (and at the end, and when stopped by a signal)"""
+    keep_every: int = 0
+    """also keep every this many iterations' checkpoint and policy as checkpoint_<iteration>.pt and policy_<iteration>.pt
+    (rsl_rl's model_<iteration>.pt: a later fine-tune needs the critic of the snapshot it starts from); 0: the latest only"""
     eval_every: int = 200_000
     """evaluate the deterministic policy every this many env steps (the paper: 200k; 0: never)"""
     eval_episodes: int = 10
@@ -148,7 +152,7 @@ PRESETS = {
                 critic_hidden=(256, 256), eval_every=50_000, threads=1),
 }
 # What a resumed run may change: where and how it runs, not what it computes.
-RUNTIME_FIELDS = {"total_timesteps", "threads", "cuda", "checkpoint_every", "eval_every", "eval_episodes",
+RUNTIME_FIELDS = {"total_timesteps", "threads", "cuda", "checkpoint_every", "keep_every", "eval_every", "eval_episodes",
                   "resume", "run_dir", "track", "wandb_project", "bench", "exp_name"}
 
 
@@ -611,7 +615,7 @@ def check_args(args):
     for name in ("num_envs", "num_steps", "update_epochs", "num_minibatches", "ode_steps", "n_critics",
                  "n_quantiles", "checkpoint_every", "eval_episodes", "total_timesteps"):
         need(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("threads", "eval_every", "critic_warmup"):
+    for name in ("threads", "eval_every", "critic_warmup", "keep_every"):
         need(getattr(args, name) >= 0, f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     for name in ("learning_rate", "clip_coef", "max_grad_norm", "vclip_delta", "huber_kappa", "init_std"):
         v = getattr(args, name)
@@ -653,6 +657,10 @@ def check_args(args):
     if holds_run(run_dir) and not own:
         raise ValueError(f"{run_dir} already holds a run; continue it with --resume {os.path.join(run_dir, 'checkpoint.pt')} "
                          f"or choose another --run-dir")
+    latest = os.path.join(run_dir, "checkpoint.pt")
+    if own and not args.bench and os.path.isfile(latest) and not os.path.samefile(latest, args.resume):
+        raise ValueError(f"--resume {args.resume}: continuing it in its folder would overwrite that folder's "
+                         f"checkpoint.pt, another checkpoint; give --run-dir for a new folder")
 
 
 def run_folder(args):
@@ -834,6 +842,12 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                 "act_dim": act_dim, "action_low": act_low.tolist(), "action_high": act_high.tolist(),
                 "global_step": global_step, **env.export_metadata()}
         export_policy(os.path.join(run_dir, "policy.pt"), actor, obs_norm, meta)
+        if args.keep_every and iteration % args.keep_every == 0:
+            for name in ("checkpoint", "policy"):
+                kept = os.path.join(run_dir, f"{name}_{iteration}.pt")
+                if not os.path.exists(kept):  # never overwritten
+                    shutil.copyfile(os.path.join(run_dir, f"{name}.pt"), f"{kept}.tmp")
+                    os.replace(f"{kept}.tmp", kept)
 
     def run_eval():
         t0 = time.time()
@@ -999,7 +1013,8 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                       f"(collect {t_learn - t_collect:.2f}s learn {now - t_learn - t_eval:.2f}s) "
                       f"v_loss {scalars['losses/value_loss']:.4f} cov {scalars['charts/cov_mean']:.3f} "
                       + "".join(f"{k} {v:.3g} " for k, v in metrics.items()) + f"ETA {eta / 60:.1f} min", flush=True)
-            if iteration % args.checkpoint_every == 0 or iteration == num_iterations or stop:
+            if iteration % args.checkpoint_every == 0 or iteration == num_iterations or stop or (
+                    args.keep_every and iteration % args.keep_every == 0):
                 save()
     except Diverged as e:
         kept = f"the last good checkpoint is kept: {ckpt_path}" if os.path.isfile(ckpt_path) else "no checkpoint was written"

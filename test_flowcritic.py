@@ -413,6 +413,38 @@ def test_resume_continues_in_the_checkpoints_own_folder(tmp_path):
     assert torch.load(b / "checkpoint.pt", weights_only=True)["global_step"] == 256
 
 
+def test_keep_every_keeps_numbered_snapshots_that_resume_only_in_a_new_folder(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    # 4 iterations of 128 steps; checkpoints every 3, kept every 2: checkpoint.pt at 3 and 4, kept at 2 and 4
+    p = _run(*TINY, "--total-timesteps", "512", "--checkpoint-every", "3", "--keep-every", "2", "--run-dir", str(a))
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert sorted(f for f in _os.listdir(a) if f.endswith(".pt")) == [
+        "checkpoint.pt", "checkpoint_2.pt", "checkpoint_4.pt", "policy.pt", "policy_2.pt", "policy_4.pt"]
+    kept = torch.load(a / "checkpoint_2.pt", weights_only=True)
+    assert (kept["iteration"], kept["global_step"]) == (2, 256)
+    assert (a / "checkpoint_4.pt").read_bytes() == (a / "checkpoint.pt").read_bytes()
+    policy, meta = fc.load_policy(str(a / "policy_2.pt"))
+    actor, norm = fc.Actor(11, 3, (16, 16)), fc.Normalizer(11)
+    actor.load_state_dict(kept["actor"])
+    norm.load_state_dict(kept["obs_norm"])
+    obs = torch.randn(4, 11) * 3
+    with torch.no_grad():
+        torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
+    assert meta["global_step"] == 256
+    # continued in its own folder it would overwrite the run's later checkpoint.pt: refused, nothing written
+    before = _files(a)
+    p = _run("--resume", str(a / "checkpoint_2.pt"), "--total-timesteps", "768")
+    assert p.returncode != 0 and len(p.stderr.strip().splitlines()) == 1 and "--run-dir" in p.stderr, p.stderr
+    assert _files(a) == before
+    # in a new folder it continues from iteration 2, keeping on the run's own --keep-every
+    p = _run("--resume", str(a / "checkpoint_2.pt"), "--total-timesteps", "768", "--run-dir", str(b))
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert _files(a) == before
+    assert sorted(f for f in _os.listdir(b) if f.startswith("checkpoint")) == [
+        "checkpoint.pt", "checkpoint_4.pt", "checkpoint_6.pt"]
+    assert torch.load(b / "checkpoint.pt", weights_only=True)["global_step"] == 768
+
+
 @pytest.mark.parametrize("flag", [["--learning-rate", "1e-3"], ["--env", "Walker2d"], ["--critic", "mse"],
                                   ["--num-envs", "8"], ["--preset", "paper"], ["--no-vclip"]])
 def test_resume_refuses_flags_that_change_the_run(tmp_path, flag):
@@ -2068,6 +2100,7 @@ BAD_CLI = [
     ("flowcritic.py", ["--n-samples", "1"]),
     ("flowcritic.py", ["--trunc-m", "10"]),
     ("flowcritic.py", ["--num-envs", "0"]),
+    ("flowcritic.py", ["--keep-every", "-1"]),
     ("flowcritic.py", ["--num-envs", "3", "--num-steps", "3"]),  # a batch that the minibatches cannot split
     ("flowcritic.py", ["--resume", "/nonexistent.pt"]),
     ("flowcritic.py", ["--num-envs", "abc"]),
