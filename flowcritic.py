@@ -499,6 +499,12 @@ class ExportedPolicy(nn.Module):
         return self.actor_mean(self.obs_norm(obs))
 
 
+def compile_export(actor, obs_norm):
+    """TorchScript compiles ExportedPolicy from this file as it is on disk at its first use. Compiled at a run's
+    start, every later export reuses it, so a run survives edits to flowcritic.py made while it trains."""
+    torch.jit.script(ExportedPolicy(copy.deepcopy(obs_norm).cpu(), copy.deepcopy(actor.mean).cpu()))
+
+
 def export_policy(path, actor, obs_norm, metadata):
     module = ExportedPolicy(copy.deepcopy(obs_norm).cpu(), copy.deepcopy(actor.mean).cpu()).eval()
     scripted = torch.jit.script(module)
@@ -768,6 +774,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
     critic = make_critic(cobs_dim, args).to(device)
     critic.bf16 = bf16
     obs_norm, cobs_norm = Normalizer(obs_dim).to(device), Normalizer(cobs_dim).to(device)
+    compile_export(actor, obs_norm)
     scaler = RewardScaler(N, args.gamma, device)
     init_note = ""
     if args.init_from is not None and ckpt is None:

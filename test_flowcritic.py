@@ -376,6 +376,27 @@ def test_resume_continues_and_export_matches_actor(tmp_path):
     with torch.no_grad():
         torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
 
+def test_export_survives_an_edit_of_flowcritic_py_under_a_running_training(tmp_path):
+    # TorchScript reads a class's source from the file at its first compile (without compile_export, lines added
+    # above the class after the import make the export fail); a training compiles the export at its start
+    import importlib.util
+
+    src = open(_os.path.join(ROOT, "flowcritic.py")).read()
+    path = tmp_path / "flowcritic_copy.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    actor, norm = mod.Actor(11, 3, (16, 16)), mod.Normalizer(11)
+    mod.compile_export(actor, norm)
+    path.write_text("# an edit\n# of the file\n" + src)
+    mod.export_policy(str(tmp_path / "p.pt"), actor, norm, {"format": "flowcritic-policy/1"})
+    policy, _ = fc.load_policy(str(tmp_path / "p.pt"))
+    obs = torch.randn(4, 11)
+    with torch.no_grad():
+        torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
+
+
 # ---------------------------------------------------------------- runs, resume, signals, divergence
 
 TINY = ["--env", "Hopper", "--num-envs", "4", "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1",
