@@ -367,14 +367,21 @@ def test_resume_continues_and_export_matches_actor(tmp_path):
     assert _json.loads(p.stdout.strip().splitlines()[-1])["global_step"] == 512
     ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert ckpt["global_step"] == 512
-    policy, meta = fc.load_policy(str(tmp_path / "policy.pt"))
+    meta = _assert_policy_is_the_checkpoints_actor(tmp_path / "policy.pt", ckpt, (32, 32))
     assert meta["format"] == "flowcritic-policy/1" and meta["obs_dim"] == 11 and meta["act_dim"] == 3
-    actor, norm = fc.Actor(11, 3, (32, 32)), fc.Normalizer(11)
+
+
+def _assert_policy_is_the_checkpoints_actor(path, ckpt, hidden):
+    """An exported Hopper policy (11 observations, 3 actions) computes the checkpoint's actor mean; its metadata."""
+    policy, meta = fc.load_policy(str(path))
+    actor, norm = fc.Actor(11, 3, hidden), fc.Normalizer(11)
     actor.load_state_dict(ckpt["actor"])
     norm.load_state_dict(ckpt["obs_norm"])
     obs = torch.randn(4, 11) * 3
     with torch.no_grad():
         torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
+    return meta
+
 
 def test_export_survives_an_edit_of_flowcritic_py_under_a_running_training(tmp_path):
     # TorchScript reads a class's source from the file at its first compile (without compile_export, lines added
@@ -444,14 +451,7 @@ def test_keep_every_keeps_numbered_snapshots_that_resume_only_in_a_new_folder(tm
     kept = torch.load(a / "checkpoint_2.pt", weights_only=True)
     assert (kept["iteration"], kept["global_step"]) == (2, 256)
     assert (a / "checkpoint_4.pt").read_bytes() == (a / "checkpoint.pt").read_bytes()
-    policy, meta = fc.load_policy(str(a / "policy_2.pt"))
-    actor, norm = fc.Actor(11, 3, (16, 16)), fc.Normalizer(11)
-    actor.load_state_dict(kept["actor"])
-    norm.load_state_dict(kept["obs_norm"])
-    obs = torch.randn(4, 11) * 3
-    with torch.no_grad():
-        torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
-    assert meta["global_step"] == 256
+    assert _assert_policy_is_the_checkpoints_actor(a / "policy_2.pt", kept, (16, 16))["global_step"] == 256
     # continued in its own folder it would overwrite the run's later checkpoint.pt: refused, nothing written
     before = _files(a)
     p = _run("--resume", str(a / "checkpoint_2.pt"), "--total-timesteps", "768")
