@@ -499,15 +499,14 @@ class ExportedPolicy(nn.Module):
         return self.actor_mean(self.obs_norm(obs))
 
 
-def compile_export(actor, obs_norm):
-    """TorchScript compiles ExportedPolicy from this file as it is on disk at its first use. Compiled at a run's
-    start, every later export reuses it, so a run survives edits to flowcritic.py made while it trains."""
-    torch.jit.script(ExportedPolicy(copy.deepcopy(obs_norm).cpu(), copy.deepcopy(actor.mean).cpu()))
+def script_policy(actor, obs_norm):
+    """The deployment policy in TorchScript, which compiles ExportedPolicy from this file as it is on disk at the
+    first call: a run calls this at its start, so its exports reuse that and survive edits to flowcritic.py."""
+    return torch.jit.script(ExportedPolicy(copy.deepcopy(obs_norm).cpu(), copy.deepcopy(actor.mean).cpu()).eval())
 
 
 def export_policy(path, actor, obs_norm, metadata):
-    module = ExportedPolicy(copy.deepcopy(obs_norm).cpu(), copy.deepcopy(actor.mean).cpu()).eval()
-    scripted = torch.jit.script(module)
+    scripted = script_policy(actor, obs_norm)
     tmp = f"{path}.tmp"
     torch.jit.save(scripted, tmp, _extra_files={"metadata.json": json.dumps(metadata)})
     os.replace(tmp, path)
@@ -774,7 +773,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
     critic = make_critic(cobs_dim, args).to(device)
     critic.bf16 = bf16
     obs_norm, cobs_norm = Normalizer(obs_dim).to(device), Normalizer(cobs_dim).to(device)
-    compile_export(actor, obs_norm)
+    script_policy(actor, obs_norm)  # compiled now, while flowcritic.py on disk is the file this run executes
     scaler = RewardScaler(N, args.gamma, device)
     init_note = ""
     if args.init_from is not None and ckpt is None:

@@ -384,7 +384,7 @@ def _assert_policy_is_the_checkpoints_actor(path, ckpt, hidden):
 
 
 def test_export_survives_an_edit_of_flowcritic_py_under_a_running_training(tmp_path):
-    # TorchScript reads a class's source from the file at its first compile (without compile_export, lines added
+    # TorchScript reads a class's source from the file at its first compile (without the early compile, lines added
     # above the class after the import make the export fail); a training compiles the export at its start
     import importlib.util
 
@@ -395,7 +395,7 @@ def test_export_survives_an_edit_of_flowcritic_py_under_a_running_training(tmp_p
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     actor, norm = mod.Actor(11, 3, (16, 16)), mod.Normalizer(11)
-    mod.compile_export(actor, norm)
+    mod.script_policy(actor, norm)  # as a run does at its start
     path.write_text("# an edit\n# of the file\n" + src)
     mod.export_policy(str(tmp_path / "p.pt"), actor, norm, {"format": "flowcritic-policy/1"})
     policy, _ = fc.load_policy(str(tmp_path / "p.pt"))
