@@ -1940,8 +1940,15 @@ def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad
     assert stand["vy_low_joint_damping"] is None  # randomisation off: one model, nothing to split
     # the reward scores the true command: standing earns less of the tracking term than walking
     assert stand["reward_terms"]["tracking_lin_vel"] < 0.7 * out["reward_terms"]["tracking_lin_vel"]
+    # --objective: PPO's objective under training's commands; the policy beats itself with a large action noise
+    goal = [_gjson.loads(run("--objective", "--envs", "6", "--steps", "620", "--action-noise", noise,
+                             "--seed", "3").stdout.strip().splitlines()[-1]) for noise in ("0", "1.5")]
+    assert all(g["objective"] and g["envs"] == 6 and g["return_se"] >= 0 for g in goal)
+    assert goal[0]["return"] > 0.5 and goal[1]["return"] < 0.7 * goal[0]["return"], goal
+    assert goal[1]["falls_per_1000_steps"] > goal[0]["falls_per_1000_steps"]
     for bad in (["--split", "nope"], ["--steps", "50"], ["--policy", __file__], ["--action-noise", "-1"],
-                ["--env-kwargs", "[1]"], ["--env-kwargs", '{"nope": 1}']):
+                ["--env-kwargs", "[1]"], ["--env-kwargs", '{"nope": 1}'], ["--objective", "--cmd", "0", "0", "0"],
+                ["--objective", "--steps", "600"]):
         proc = run(*bad)
         assert proc.returncode != 0 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 

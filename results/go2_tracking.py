@@ -16,6 +16,14 @@ is a gap of training, not of transfer to another model.
 standing still earns under --cmd:
 
     python results/go2_tracking.py --cmd 0.5 0 0 --shown-cmd 0 0 0
+
+--objective measures what PPO maximises instead: commands drawn and resampled every 5 s as in training, falls
+ending episodes (no time limit, as training bootstraps it), and the mean discounted return sum_k gamma^k r_(t+k)
+(gamma 0.99, stopped at a fall) from every state visited after the first 2 s, over a lookahead of 500 steps
+(gamma^500 < 0.007), with its standard error over the robots. With --action-noise at a run's exploration std it
+is the stochastic policy's objective, so two snapshots of one run show whether its updates raised it:
+
+    python results/go2_tracking.py --objective --task Go2Clutter --envs 128 --steps 800 --env-kwargs '{...}'
 """
 import argparse
 import json
@@ -30,10 +38,41 @@ sys.path.insert(0, ROOT)
 import envs  # noqa: E402
 
 
+LOOKAHEAD, GAMMA = 500, 0.99
+
+
+def objective(a, env, policy):
+    """--objective: the mean discounted return over the states visited after the first 2 s (see the docstring)."""
+    gen = torch.Generator().manual_seed(a.seed)
+    obs, rewards, falls, terms = env.reset(), [], [], []
+    with torch.no_grad():
+        for t in range(a.steps):
+            action = policy(obs)
+            obs, r, terminated, _, info = env.step(action + a.action_noise * torch.randn(action.shape, generator=gen))
+            rewards.append(r.numpy().astype(np.float64))
+            falls.append(terminated.numpy())
+            if t >= 100:
+                terms.append(info["reward_terms"])
+    ret, returns = np.zeros(a.envs), []
+    for r, fell in zip(reversed(rewards), reversed(falls)):  # G_t = r_t + gamma G_(t+1), 0 after a fall
+        ret = r + GAMMA * ret * ~fell
+        returns.append(ret)
+    per_robot = np.mean(returns[::-1][100 : a.steps - LOOKAHEAD], 0)
+    # returns from the last LOOKAHEAD steps are cut short; they are left out: gamma^500 of a return is < 0.7 % of it
+    print(json.dumps({"task": a.task, "objective": True, "action_noise": a.action_noise, "gamma": GAMMA,
+                      "envs": a.envs, "steps": a.steps,
+                      "return": round(float(per_robot.mean()), 4),
+                      "return_se": round(float(per_robot.std(ddof=1) / np.sqrt(a.envs)), 4),
+                      "reward_per_step": round(float(np.mean(rewards[100:])), 5),
+                      "falls_per_1000_steps": round(1000 * float(np.mean(falls)), 3),
+                      "reward_terms": {k: round(float(np.mean([d[k] for d in terms])), 5)
+                                       for k in terms[0] if any(d[k] for d in terms)}}))
+
+
 def main():
     p = envs.OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default=os.path.join(ROOT, "assets/go2/policy.pt"), help="exported Go2 policy")
-    p.add_argument("--cmd", type=float, nargs=3, default=(0.0, 0.4, 0.0), metavar=("VX", "VY", "WZ"),
+    p.add_argument("--cmd", type=float, nargs=3, metavar=("VX", "VY", "WZ"),
                    help="the constant command the robots get, m/s, m/s, rad/s (default: 0 0.4 0)")
     p.add_argument("--shown-cmd", type=float, nargs=3, metavar=("VX", "VY", "WZ"),
                    help="the command in the policy's observation (default: --cmd)")
@@ -46,9 +85,15 @@ def main():
     p.add_argument("--steps", type=int, default=400, help="control steps, 50 per second (default: 400)")
     p.add_argument("--split", default="joint_damping", help="a GO2_RANDOMIZATION quantity (default: joint_damping)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--objective", action="store_true",
+                   help="commands drawn as in training; print the mean discounted return (see above)")
     a = p.parse_args()
-    if a.envs < 2 or a.steps <= 100:
-        sys.exit("error: --envs must be >= 2 and --steps > 100 (the first 2 s are not counted)")
+    if a.objective and (a.cmd is not None or a.shown_cmd is not None):
+        sys.exit("error: --objective draws the commands as training does; it takes no --cmd or --shown-cmd")
+    a.cmd = (0.0, 0.4, 0.0) if a.cmd is None and not a.objective else a.cmd
+    if a.envs < 2 or a.steps <= 100 + LOOKAHEAD * a.objective:
+        sys.exit(f"error: --envs must be >= 2 and --steps > {100 + LOOKAHEAD * a.objective} (the first 2 s are not "
+                 "counted" + (f", nor the last {LOOKAHEAD}, the returns' lookahead)" if a.objective else ")"))
     if not 0 <= a.seed < 2**31:
         sys.exit(f"error: --seed must be in [0, 2^31), got {a.seed}")
     if not 0 <= a.action_noise <= 10:
@@ -63,8 +108,8 @@ def main():
         assert isinstance(kwargs, dict)
     except (ValueError, AssertionError):
         sys.exit(f"error: --env-kwargs must be a JSON object, got {a.env_kwargs!r}")
-    fixed = {"history": "the policy's obs_history", "command_resample_steps": "a constant --cmd",
-             "max_episode_steps": "no time limit"}
+    fixed = {"history": "the policy's obs_history", "max_episode_steps": "no time limit",
+             **({} if a.objective else {"command_resample_steps": "a constant --cmd"})}
     if set(kwargs) & set(fixed):
         sys.exit("error: --env-kwargs: " + ", ".join(f"{k} is set here ({fixed[k]})" for k in kwargs if k in fixed))
     extra = {"metadata.json": ""}
@@ -78,10 +123,12 @@ def main():
     torch.set_num_threads(1)
     try:
         own = {"history": meta.get("obs_history", 1), "gait_frequency": meta.get("gait_frequency", 0.0)}
-        env = envs.make(a.task, num_envs=a.envs, seed=a.seed, **{**kwargs, **own,
-                        "command_resample_steps": 10**9, "max_episode_steps": 10**9})
+        held = {"max_episode_steps": 10**9, **({} if a.objective else {"command_resample_steps": 10**9})}
+        env = envs.make(a.task, num_envs=a.envs, seed=a.seed, **{**kwargs, **own, **held})
     except (TypeError, ValueError) as e:
         sys.exit(f"error: --env-kwargs: {e}")
+    if a.objective:
+        return objective(a, env, policy)
     shown = a.cmd if a.shown_cmd is None else a.shown_cmd
     gen = torch.Generator().manual_seed(a.seed)
     names = list(env.obs_scales)  # the frame's layout: each term's columns in this order
