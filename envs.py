@@ -946,6 +946,15 @@ GO2_OBS_NOISE = {"base_ang_vel": 0.2, "projected_gravity": 0.05, "command": 0.0,
 # A trot: the feet's offsets in the gait cycle (FL, FR, RL, RR), the diagonal pairs half a cycle apart; a foot
 # is in stance over the first half of its cycle (walk-these-ways' trot, duty factor 0.5).
 GO2_TROT_OFFSETS = np.array([0.0, 0.5, 0.5, 0.0])
+# The left-right mirror through the trunk's sagittal plane (y -> -y), per observation term as a signed permutation
+# (index, sign): mirrored[i] = sign[i] * x[index[i]]. Vectors flip their y, angular velocities (pseudo-vectors)
+# their x and z, the command its vy and yaw rate; the legs swap FL <-> FR and RL <-> RR with the hip (abduction)
+# angle negated, which maps offsets from GO2_DEFAULT_Q alike (its hips are +-0.1); the gait clock moves half a
+# cycle (the mirrored trot is the other diagonal's, GO2_TROT_OFFSETS + 0.5). The action maps as the joints do.
+GO2_MIRROR_LEGS = (np.array([3, 4, 5, 0, 1, 2, 9, 10, 11, 6, 7, 8]), np.tile([-1.0, 1.0, 1.0], 4))
+GO2_MIRROR = {"base_ang_vel": ([0, 1, 2], [-1.0, 1.0, -1.0]), "projected_gravity": ([0, 1, 2], [1.0, -1.0, 1.0]),
+              "command": ([0, 1, 2], [1.0, -1.0, -1.0]), "joint_pos": GO2_MIRROR_LEGS, "joint_vel": GO2_MIRROR_LEGS,
+              "last_action": GO2_MIRROR_LEGS, "gait_clock": ([0, 1], [-1.0, -1.0])}
 
 # Domain randomisation: what differs between published Go2 models and the real robot, drawn uniformly per env
 # at every episode start (randomize=True; IMU and encoder noise is GO2_OBS_NOISE, switched by noise=True).
@@ -1278,6 +1287,17 @@ class Go2(MujocoVecEnv):
         self.past[self.fresh] = obs[self.fresh, None]
         self.fresh[:] = False
         return np.concatenate([obs, self.past.reshape(len(obs), -1)], 1)
+
+    def mirror_maps(self):
+        """(obs index, obs sign, action index, action sign): GO2_MIRROR over the policy observation's frames."""
+        index, sign, start = [], [], 0
+        for k, scale in self.obs_scales.items():
+            index.append(start + np.asarray(GO2_MIRROR[k][0]))
+            sign.append(GO2_MIRROR[k][1])
+            start += len(scale)
+        index, sign = np.concatenate(index), np.concatenate(sign)
+        frames = np.arange(self.history)[:, None] * self.frame_dim  # the newest frame first, as observation() stacks
+        return (index + frames).ravel(), np.tile(sign, self.history), *GO2_MIRROR_LEGS
 
     def privileged(self):
         return [self.base_lin_vel * 2.0, self.foot_contacts.astype(float), np.stack(list(self.params.values()), 1)]

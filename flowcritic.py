@@ -71,6 +71,10 @@ class Args:
     """normalise advantages per minibatch"""
     ent_coef: float = 0.0
     """entropy bonus coefficient (not in Table I; CleanRL's continuous default)"""
+    mirror_coef: float = 0.0
+    """weight of a left-right mirror loss on the actor mean, mean (mu(M s) - M mu(s))^2 with the target M mu(s)
+    held fixed (Yu et al. 2018; rsl_rl's symmetry mirror_loss_coeff), for tasks with a mirror (the Go2 tasks);
+    not in the paper: 0, off"""
     max_grad_norm: float = 1.0
     """gradient-norm clip, applied to actor and critic separately"""
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -625,7 +629,7 @@ def check_args(args):
     for name in ("learning_rate", "clip_coef", "max_grad_norm", "vclip_delta", "huber_kappa", "init_std"):
         v = getattr(args, name)
         need(math.isfinite(v) and v > 0, f"--{name.replace('_', '-')} must be a finite number > 0, got {v}")
-    for name in ("ent_coef", "cov_alpha"):
+    for name in ("ent_coef", "cov_alpha", "mirror_coef"):
         v = getattr(args, name)
         need(math.isfinite(v) and v >= 0, f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     need(0 < args.gamma <= 1, f"--gamma must be in (0, 1], got {args.gamma}")
@@ -646,6 +650,9 @@ def check_args(args):
     except Exception:
         raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
     envs.check_make(args.env, args.num_envs, seed=args.seed, **kw)
+    need(args.mirror_coef == 0 or hasattr(envs.TASKS.get(args.env), "mirror_maps"),
+         f"--mirror-coef needs a task with a left-right mirror "
+         f"({', '.join(k for k, c in envs.TASKS.items() if hasattr(c, 'mirror_maps'))}), got --env {args.env}")
     if args.init_from is not None and args.resume is None:  # a resumed run was initialised at its start
         env = envs.make(args.env, 1, seed=args.seed, **kw)
         obs_dim, act_dim = env.obs_dim, env.act_dim
@@ -765,6 +772,9 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
         if args.eval_every else None
     obs_dim, cobs_dim, act_dim = env.obs_dim, env.critic_obs_dim, env.act_dim
     act_low, act_high = env.action_low.to(device), env.action_high.to(device)
+    if args.mirror_coef:
+        mirror = [torch.as_tensor(m, device=device, dtype=torch.long if i % 2 == 0 else torch.float32)
+                  for i, m in enumerate(env.mirror_maps())]  # obs index, obs sign, action index, action sign
     bf16, bf16_speedup = args.bf16 == "on", None
     if args.critic == "flow" and args.bf16 == "auto":
         bf16, bf16_speedup = (True, None) if device.type == "cuda" else bf16_is_faster(args.critic_hidden, cobs_dim)
@@ -952,6 +962,11 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                     if args.norm_adv:
                         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
                     pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
+                    if args.mirror_coef:  # the mirrored state's mean against the mirror of this state's mean
+                        mirrored = obs_buf.reshape(-1, obs_dim)[mb][:, mirror[0]] * mirror[1]
+                        mu = actor.mean(obs_norm(mirrored) if args.norm_obs else mirrored)
+                        mirror_loss = (mu - dist.mean.detach()[:, mirror[2]] * mirror[3]).pow(2).mean()
+                        pg_loss = pg_loss + args.mirror_coef * mirror_loss
                     entropy = dist.entropy().sum(-1).mean()
                     # Critic and actor share no parameters: one backward pass gives each its own gradient.
                     critic_opt.zero_grad(set_to_none=True)
@@ -999,6 +1014,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                 "charts/eval_time": t_eval,
                 "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
                 "losses/entropy": entropy.item(), "losses/approx_kl": approx_kl.item(),
+                **({"losses/mirror_loss": mirror_loss.item()} if args.mirror_coef else {}),
                 "losses/clipfrac": torch.stack(clipfracs).mean().item(), "losses/explained_variance": explained_var,
                 "charts/unstable_resets": unstable,
                 "charts/episodic_length": float(np.mean(ep_lengths)) if ep_lengths else float("nan"),

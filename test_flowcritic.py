@@ -1355,6 +1355,59 @@ def test_go2_history_frames_are_the_observations_the_policy_saw():
     env.close()
 
 
+def test_go2_mirror_maps_are_the_mirrored_robots_observation_and_action():
+    import envs
+    # gait clock at 1 Hz: half a cycle is 25 control steps, so the mirrored robot's clock can be set exactly
+    env = envs.make("Go2", num_envs=2, seed=0, randomize=False, noise=False, history=3, gait_frequency=1.0)
+    env.reset()
+    index, sign, a_index, a_sign = env.mirror_maps()
+    assert sorted(index) == list(range(env.obs_dim)) and sorted(a_index) == list(range(12))
+    x = np.random.default_rng(0).normal(size=env.obs_dim)
+    np.testing.assert_array_equal((x[index] * sign)[index] * sign, x)  # an involution
+    rng = np.random.default_rng(1)
+    q, v = env.qpos.copy(), env.qvel.copy()
+    quat = rng.normal(size=4) + [3, 0, 0, 0]
+    q[0, :7] = [0.3, 0.2, 0.3, *(quat / np.linalg.norm(quat))]
+    q[0, 7:], v[0] = envs.GO2_DEFAULT_Q + rng.normal(0, 0.2, 12), rng.normal(0, 0.5, 18)
+    # the mirror image by hand: y -> -y, the quaternion's x and z flip, the legs swap with the hips negated
+    swap = lambda j: j[[3, 4, 5, 0, 1, 2, 9, 10, 11, 6, 7, 8]] * np.tile([-1, 1, 1], 4)
+    q[1, :7] = q[0, :7] * [1, -1, 1, 1, -1, 1, -1]
+    q[1, 7:], v[1, :6], v[1, 6:] = swap(q[0, 7:]), v[0, :6] * [1, -1, 1, -1, 1, -1], swap(v[0, 6:])
+    env.set_state(q, v)
+    env.commands[:] = [[0.5, 0.3, 0.4], [0.5, -0.3, -0.4]]
+    env.last_action[0] = rng.normal(size=12)
+    env.last_action[1] = swap(env.last_action[0])
+    env.gait_tick[:] = [7, 32]
+    o = env.clean_observation()
+    np.testing.assert_allclose(o[1], o[0][index[:env.frame_dim]] * sign[:env.frame_dim], atol=1e-12)
+    action = rng.normal(0, 0.5, 12)  # the mirrored action keeps the two mirror images (the model is symmetric)
+    for _ in range(10):
+        obs, *_ = env.step(torch.tensor(np.stack([action, action[a_index] * a_sign]), dtype=torch.float32))
+    obs = obs.numpy()
+    np.testing.assert_allclose(obs[1], obs[0][index] * sign, atol=5e-3)
+    assert np.abs(obs[1] - obs[0]).max() > 0.1  # not trivially: the two robots do differ
+    env.close()
+
+
+def test_mirror_loss_makes_the_actor_symmetric(tmp_path):
+    import envs
+    env = envs.make("Go2", num_envs=64, seed=3, history=2)
+    index, sign, a_index, a_sign = (torch.as_tensor(m) for m in env.mirror_maps())
+    obs = env.reset()
+    for _ in range(5):
+        obs, *_ = env.step(torch.randn(64, 12) * 0.3)
+    asym = {}  # mean |mu(M s) - M mu(s)| relative to mean |mu(s)|, over states the run did not train on
+    for coef in (0.0, 100.0):
+        fc.train(_tiny_args(tmp_path / str(coef), env="Go2", env_kwargs='{"history": 2}', num_envs=8, num_steps=16,
+                            update_epochs=10, learning_rate=3e-3, max_grad_norm=100.0, mirror_coef=coef), quiet=True)
+        policy = torch.jit.load(str(tmp_path / str(coef) / "policy.pt"))
+        with torch.no_grad():
+            mu = policy(obs)
+            asym[coef] = ((policy(obs[:, index] * sign.float()) - mu[:, a_index] * a_sign.float()).abs().mean()
+                          / mu.abs().mean()).item()
+    assert asym[100.0] < 0.6 * asym[0.0], asym  # measured: 0.68 against 1.57
+
+
 def test_go2_feet_air_time_pays_air_time_past_its_target_at_each_touchdown():
     for target in (0.5, 0.1):  # legged_gym's default, mujoco_playground's
         env = _go2_make("Go2", 8, randomize=True, feet_air_time_target=target)
@@ -2157,6 +2210,8 @@ BAD_CLI = [
     ("flowcritic.py", ["--init-from", "{inputs}/garbage.pt"]),
     ("flowcritic.py", ["--env", "Hopper", "--init-from", "{inputs}/ant.pt"]),  # another task's actor
     ("flowcritic.py", ["--init-std", "0"]),
+    ("flowcritic.py", ["--mirror-coef", "-1"]),
+    ("flowcritic.py", ["--mirror-coef", "0.1"]),  # Hopper has no left-right mirror
     ("flowcritic.py", ["--env", "CartPole-v1"]),  # discrete actions
     ("results/grid.py", ["--tasks", "Nope"]),
     ("results/grid.py", ["--jobs", "two"]),
