@@ -9,6 +9,7 @@
         --duration 10 --heading-hold                     # 6 steps up, the heading held from the IMU
     python go2_deploy.py --variants                      # one table: the script on every held-out model variant
     python go2_deploy.py --terrain clutter --cmd 0.5 0 0 --trials 20   # one table: 20 clutter layouts
+    python go2_deploy.py --variants --sensor-noise --trials 10         # each variant 10 times, noisy sensors
 
 The loop uses only what the robot's own controller has: the IMU (gyro, orientation), the joint encoders, the
 policy file and its metadata (observation layout and scales, default pose, PD gains, action scale, control
@@ -17,7 +18,8 @@ so any Go2 MJCF with torque (`motor`) actuators works. Physics and PD run at PHY
 rate it was trained for. The base velocity in the summary is read from the simulator, for evaluation only.
 Terrain (--terrain) is added to the --xml scene on the fly; a model variant (--variant, --variants) edits the
 loaded model (VARIANTS) and the motors (torque strength, gain errors, actuation latency).
-Not modelled: sensor noise, motor dynamics beyond those; the fall check ignores the clutter's height.
+Sensor noise is off unless --sensor-noise (the training env's IMU and encoder noise, drawn from --seed).
+Not modelled: motor dynamics beyond those; the fall check ignores the clutter's height.
 """
 import contextlib
 import io
@@ -56,6 +58,9 @@ OBS_TERM_DIMS = {"base_ang_vel": 3, "projected_gravity": 3, "command": 3,
                  "joint_pos": 12, "joint_vel": 12, "last_action": 12,
                  "gait_clock": 2}  # the controller's own clock: sin, cos of 2 pi gait_frequency t
 REPO = Path(__file__).resolve().parent
+# --sensor-noise: legged_gym's noise_scales, uniform in +-this (raw units) times the term's obs scale, as the
+# training env draws it (envs.GO2_OBS_NOISE; a test checks they agree); the other terms are noise-free.
+SENSOR_NOISE = {"base_ang_vel": 0.2, "projected_gravity": 0.05, "joint_pos": 0.01, "joint_vel": 1.5}
 
 # --terrain clutter: the training task's obstacles (envs.GO2_CLUTTER, same sizes and density), fixed to the
 # floor over a disk around the start, none within CLUTTER_CLEAR of it; the layout is drawn from --seed.
@@ -117,7 +122,7 @@ class Args:
     rise: float = 0.10
     """stairs: height of each step (m)"""
     seed: int = 0
-    """terrain draw: the clutter layout, the distance to the stairs"""
+    """terrain draw: the clutter layout, the distance to the stairs; with --sensor-noise, the noise too"""
     trials: int = 1
     """runs with seeds --seed .. --seed + trials - 1, summarised in one table"""
     variant: str | None = None
@@ -125,6 +130,10 @@ class Args:
     object with VARIANTS' keys, e.g. '{"damping": 2.0, "foot": {"condim": 6}}'"""
     variants: bool = False
     """run on every held-out model variant and print one table"""
+    sensor_noise: bool = False
+    """add the training env's IMU and encoder noise to every observation frame (SENSOR_NOISE), drawn from --seed:
+    on flat ground, --trials then repeats a run of one model with other noise (without it a flat run is
+    deterministic)"""
     heading_hold: bool = False
     """close a heading loop around the policy from the IMU: the heading to hold starts at the first tick's and
     advances with the commanded yaw rate, and the yaw-rate command the policy sees is the commanded one plus
@@ -182,9 +191,9 @@ def check_args(args):
         raise DeployError(f"--seed must be in [0, 2^31) and --trials in [1, 10000], got {args.seed} and {args.trials}")
     if args.terrain != "stairs" and args.rise != Args.rise:
         raise DeployError(f"--rise is the stairs' step height; add --terrain stairs (got --terrain {args.terrain})")
-    if args.terrain == "flat" and (args.seed != Args.seed or args.trials > 1):
+    if args.terrain == "flat" and not args.sensor_noise and (args.seed != Args.seed or args.trials > 1):
         raise DeployError("--seed and --trials draw clutter layouts and stairs distances: flat ground has none "
-                          "(the run is deterministic); add --terrain clutter or stairs")
+                          "(the run is deterministic); add --terrain clutter or stairs, or --sensor-noise")
     if args.variant is not None:
         variant_edits(args.variant)
     if args.variants and args.variant is not None:
@@ -502,6 +511,12 @@ def observation(meta, gyro, quat, command, q, qdot, last_action, t=0.0):
                           ).astype(np.float32)
 
 
+def sensor_noise_scale(meta):
+    """Per observation column of one frame: the half-width of its uniform noise (SENSOR_NOISE x the term's scale)."""
+    return np.concatenate([SENSOR_NOISE.get(t["name"], 0.0) * np.asarray(t["scale"], dtype=np.float64)
+                           for t in meta["obs_terms"]])
+
+
 def command_schedule(args, control_dt):
     """[(cmd, start_tick, end_tick)] covering the run."""
     if args.cmd is not None:
@@ -687,6 +702,8 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
     q_target = q_target_prev = default_q.copy()
     last_action = np.zeros(len(GO2_JOINTS))
     past = None  # the policy's previous observation frames, newest first (metadata obs_history - 1 of them)
+    noise = sensor_noise_scale(meta) if args.sensor_noise else None
+    noise_rng = np.random.default_rng([seed, 1])  # its own stream: the terrain's draws stay as without noise
     fall, fall_tick, steps_climbed = None, None, 0
     heading = None  # --heading-hold: the heading to hold, the IMU's at the first tick, then + commanded rate x dt
     log_tick, log_vel = [], []
@@ -727,6 +744,8 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
                     if fall is None:
                         steps_climbed = max(steps_climbed, step)
                         frame = observation(meta, gyro, quat, command, q, qdot, last_action, tick * control_dt)
+                        if noise is not None:
+                            frame = (frame + noise_rng.uniform(-1, 1, frame.shape) * noise).astype(frame.dtype)
                         past = [frame] * (meta.get("obs_history", 1) - 1) if past is None else past
                         obs = np.concatenate([frame, *past])
                         past = [frame, *past[:-1]] if past else past

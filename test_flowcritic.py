@@ -1897,6 +1897,22 @@ def _deploy_args(tmp_path, **kw):
     return go2_deploy.Args(policy=_untrained_policy(tmp_path / "policy.pt"), **kw)
 
 
+def test_deploy_sensor_noise_is_the_training_envs_and_repeats_by_seed(tmp_path):
+    for options in ({}, {"gait_frequency": 2.0}):  # the clock's columns are noise-free in both
+        env = _genvs.make("Go2", num_envs=1, **options)
+        meta = {**_go2_metadata(), **env.export_metadata()}
+        np.testing.assert_allclose(go2_deploy.sensor_noise_scale(meta), env.obs_noise, rtol=0, atol=1e-12)
+        env.close()
+    policy = str(_DROOT / "assets/go2/policy.pt")  # a walking policy, so that the noise changes its path
+    run = lambda **kw: go2_deploy.run(go2_deploy.Args(policy=policy, cmd=(0.5, 0.0, 0.0), duration=2.0, **kw))
+    strip = lambda r: {k: v for k, v in r.items() if not k.startswith("inference")}
+    a, b, again = (strip(run(sensor_noise=True, seed=s)) for s in (1, 2, 1))
+    clean = strip(run())
+    assert a == again and a != b and a != clean and clean["segments"] and not a["fell"]
+    with pytest.raises(go2_deploy.DeployError, match="--sensor-noise"):
+        go2_deploy.run(go2_deploy.Args(policy=policy, seed=3))  # flat and noise-free: a seed draws nothing
+
+
 def test_deploy_terrains_build_and_step(tmp_path):
     flat = _dmj.MjModel.from_xml_path(str(_DROOT / "assets/go2/scene.xml"))
     for terrain, extra in (("clutter", None), ("stairs", 6)):
