@@ -1100,7 +1100,8 @@ def benchmark(args):
         ckpt = load_checkpoint(args.resume)
         field.load_state_dict({k[len("field."):]: v for k, v in ckpt["critic"].items()})
         cobs_norm.load_state_dict(ckpt["cobs_norm"])
-    states = [env.reset()]  # real states: the first steps of episodes under random actions
+    env.reset()
+    states = [env.critic_obs()]  # real states: the first steps of episodes under random actions
     while len(states) * args.num_envs < n_states:
         lo, hi = env.action_low, env.action_high
         env.step(lo + (hi - lo) * torch.rand(args.num_envs, env.act_dim))

@@ -477,6 +477,15 @@ def test_resume_refuses_flags_that_change_the_run(tmp_path, flag):
     assert _files(tmp_path) == before
 
 
+def test_bench_runs_on_a_task_whose_critic_sees_more_than_the_actor():
+    # Go2's critic observation (privileged terms) is longer than the policy's: the sampled states
+    # must all be critic observations (the first batch was once the policy's, a size mismatch).
+    p = _run("--bench", "--env", "Go2", "--num-envs", "4", "--num-steps", "4", "--num-minibatches", "1",
+             "--update-epochs", "1", "--actor-hidden", "16", "--critic-hidden", "16", "16", "--threads", "1")
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+    assert "return sampling fp32: 20 states" in p.stdout and "flow / mse iteration time" in p.stdout, p.stdout
+
+
 def test_bench_resume_refuses_a_checkpoint_without_a_flow_field(tmp_path):
     assert _run(*TINY, "--critic", "mse", "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
     p = _run("--bench", "--resume", str(tmp_path / "checkpoint.pt"))
