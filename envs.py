@@ -303,9 +303,28 @@ class MujocoVecEnv:
         for k in cls.positive_options:
             if options.get(k, getattr(cls, k)) < 1:
                 raise ValueError(f"{where}: {k} must be >= 1, got {options[k]}")
-        if "xml" in options and not os.path.isfile(options["xml"]):
-            raise ValueError(f"{where}: xml {options['xml']!r} is not a file")
+        if "xml" in options:
+            cls._check_xml(where, options["xml"])
         return options
+
+    @classmethod
+    def _check_xml(cls, where, xml):
+        """Another MJCF of the same robot: it must compile and have the task's joints and actuators."""
+        if not os.path.isfile(xml):
+            raise ValueError(f"{where}: xml {xml!r} is not a file")
+        try:
+            model = mujoco.MjModel.from_xml_path(xml)
+        except ValueError as e:
+            raise ValueError(f"{where}: xml {xml!r} does not load: {' '.join(str(e).split())}") from None
+        names = lambda m: ([m.joint(j).name for j in range(m.njnt) if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE],
+                           m.nu)
+        (joints, nu), (want, want_nu) = names(model), names(mujoco.MjModel.from_xml_path(cls.xml))
+        if (len(joints), nu) != (len(want), want_nu):
+            raise ValueError(f"{where}: xml {xml!r} is another robot: {len(joints)} joints and {nu} actuators, "
+                             f"the task's {len(want)} and {want_nu}")
+        if joints != want:
+            got, name = next((g, w) for g, w in zip(joints, want) if g != w)
+            raise ValueError(f"{where}: xml {xml!r} is another robot: joint {got!r} where the task has {name!r}")
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
         for k, v in self.check_args(num_envs, seed, device, **options).items():
@@ -655,7 +674,10 @@ class GymnasiumVecEnv:
         """kwargs, if the env's constructor (or gymnasium.make) takes them; bool parameters only as bools."""
         _check_common(name, num_envs, seed, device)
         entry = gym.spec(name).entry_point
-        creator = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+        try:
+            creator = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+        except Exception as e:  # e.g. Box2D not installed
+            raise ValueError(f"{name}: {type(e).__name__}: {' '.join(str(e).split())}") from None
         params, takes_any = {"max_episode_steps": None, "disable_env_checker": None}, True  # gymnasium.make's
         for init in [c.__init__ for c in creator.__mro__] if isinstance(creator, type) else [creator]:
             sig = inspect.signature(init).parameters.values()  # **kwargs go on to the base class's __init__
@@ -670,9 +692,19 @@ class GymnasiumVecEnv:
         for k, v in kwargs.items():
             if isinstance(params.get(k), bool):
                 _option(name, k, v, params[k])
-        with gym.make(name, **kwargs) as probe:
-            if not all(isinstance(space, gym.spaces.Box) for space in (probe.observation_space, probe.action_space)):
-                raise ValueError(f"{name}: only Box observation and action spaces are supported")
+        if kwargs.get("render_mode") is not None:  # a window or frames at every step: not for a batch of envs
+            raise ValueError(f"{name}: render_mode is not for training; leave it out (go2_deploy.py --viewer shows a policy)")
+        try:  # one env made, reset and stepped: what Gymnasium itself refuses, as one line
+            with gym.make(name, **kwargs) as probe:
+                spaces = (probe.observation_space, probe.action_space)
+                if all(isinstance(space, gym.spaces.Box) for space in spaces):
+                    probe.reset(seed=seed)
+                    probe.step(probe.action_space.sample())
+        except Exception as e:
+            raise ValueError(f"{name}: Gymnasium refuses {kwargs or 'it'}: {type(e).__name__}: "
+                             f"{' '.join(str(e).split())}") from None
+        if not all(isinstance(space, gym.spaces.Box) for space in spaces):
+            raise ValueError(f"{name}: only Box observation and action spaces are supported")
         return kwargs
 
     def __init__(self, name, num_envs, seed=0, device="cpu", **kwargs):

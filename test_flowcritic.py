@@ -1032,6 +1032,12 @@ BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
     ("Hopper", 2, {"healthy_z_range": [0.7]}, "healthy_z_range must be 2 numbers"),
     ("Hopper", 2, {"step": 1}, "unknown option step"),  # a method is not an option
     ("Hopper", 2, {"xml": "/nonexistent.xml"}, "is not a file"),
+    ("Hopper", 2, {"xml": _os.path.join(ROOT, "README.md")}, "xml .* does not load: XML parse error"),
+    ("Go2", 2, {"xml": _os.path.join(_envs.GYM_ASSETS, "ant.xml")}, "another robot: 8 joints and 8 actuators, the task's 12 and 12"),
+    ("Hopper", 2, {"xml": _os.path.join(_envs.GYM_ASSETS, "walker2d_v5.xml")}, "another robot: 9 joints"),
+    ("Pusher-v5", 2, {"frame_skip": 0}, "Gymnasium refuses .*ZeroDivisionError"),
+    ("Pusher-v5", 2, {"reward_dist_weight": "abc"}, "Gymnasium refuses .*TypeError"),  # fails at the first step
+    ("Pusher-v5", 2, {"render_mode": "human"}, "render_mode is not for training"),
     ("Hopper", 0, {}, "num_envs must be an integer >= 1, got 0"),
     ("Hopper", 2.0, {}, "num_envs must be an integer"),
     ("Hopper", True, {}, "num_envs must be an integer"),
@@ -1050,6 +1056,15 @@ def test_envs_make_refuses_bad_arguments(name, num_envs, kwargs, match):
     assert "\n" not in str(e.value)
     with pytest.raises(ValueError, match=match):
         _envs.make(name, num_envs, **kwargs)
+
+
+def test_envs_xml_option_takes_the_same_robot_and_names_the_first_joint_that_differs(tmp_path):
+    text = open(_envs.Hopper.xml).read()
+    (tmp_path / "same.xml").write_text(text.replace('rgba="0.8 0.6 0.4 1"', 'rgba="0.1 0.6 0.4 1"'))
+    (tmp_path / "renamed.xml").write_text(text.replace('"leg_joint"', '"knee"'))  # the joint and its motor
+    assert _envs.check_make("Hopper", 2, xml=str(tmp_path / "same.xml")) is None
+    with pytest.raises(ValueError, match="another robot: joint 'knee' where the task has 'leg_joint'"):
+        _envs.check_make("Hopper", 2, xml=str(tmp_path / "renamed.xml"))
 
 
 def test_envs_make_takes_task_settings_as_options():
