@@ -16,6 +16,7 @@ import glob
 import inspect
 import numbers
 import os
+import signal
 import sys
 import time
 
@@ -941,6 +942,7 @@ def positive_int(text):
 
 
 def main():
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # piped into `head`: end quietly, as Unix tools do
     p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bench", action="store_true", help="run the throughput benchmark")
     p.add_argument("--env", default="Ant", choices=list(TASKS), help="built-in task name")

@@ -524,6 +524,8 @@ def load_policy(path):
 
 
 CHECKPOINT_FORMAT = "flowcritic-checkpoint/1"
+CHECKPOINT_KEYS = {"actor", "critic", "obs_norm", "cobs_norm", "actor_opt", "critic_opt", "reward_scaler", "torch_rng",
+                   "args", "global_step", "iteration", "history", "eval_history", "wall_s"}
 RUN_FILES = ("checkpoint.pt", "policy.pt", "summary.json")
 
 
@@ -539,7 +541,7 @@ def save_checkpoint(path, state):
 
 def load_checkpoint(path):
     if not os.path.isfile(path):
-        raise ValueError(f"--resume: no such checkpoint file: {path}")
+        raise ValueError(f"--resume: no such checkpoint file: {path or repr(path)}")
     try:
         with warnings.catch_warnings():  # torch warns (a second line) when handed e.g. an exported policy
             warnings.simplefilter("ignore")
@@ -550,6 +552,9 @@ def load_checkpoint(path):
         raise ValueError(f"--resume: {path} is not a checkpoint written by flowcritic.py ({type(e).__name__})")
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"--resume: {path} is not a {CHECKPOINT_FORMAT} checkpoint written by flowcritic.py")
+    missing = sorted(CHECKPOINT_KEYS - set(ckpt))
+    if missing:
+        raise ValueError(f"--resume: {path} lacks {', '.join(missing)}: not a whole checkpoint")
     return ckpt
 
 
@@ -573,6 +578,9 @@ def load_init(path):
     else:
         if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"--init-from: {path} is not a {CHECKPOINT_FORMAT} checkpoint written by flowcritic.py")
+        missing = sorted({"actor", "obs_norm", "critic", "cobs_norm", "args", "reward_scaler"} - set(ckpt))
+        if missing:
+            raise ValueError(f"--init-from: {path} lacks {', '.join(missing)}: not a whole checkpoint")
         src = {"actor_mean": {k[5:]: v for k, v in ckpt["actor"].items() if k.startswith("mean.")},
                "obs_norm": ckpt["obs_norm"], "critic": ckpt["critic"], "cobs_norm": ckpt["cobs_norm"],
                "critic_kind": ckpt["args"]["critic"],
@@ -667,6 +675,9 @@ def check_args(args):
         check_writable(args.run_dir, "--run-dir")
     run_dir, own = run_folder(args)
     if holds_run(run_dir) and not own:
+        if not os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):  # e.g. stopped before its first checkpoint
+            raise ValueError(f"{run_dir} holds a run that left no checkpoint.pt to continue; "
+                             f"move that folder away or choose another --run-dir")
         raise ValueError(f"{run_dir} already holds a run; continue it with --resume {os.path.join(run_dir, 'checkpoint.pt')} "
                          f"or choose another --run-dir")
     latest = os.path.join(run_dir, "checkpoint.pt")
@@ -750,7 +761,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
         torch.set_num_threads(args.threads)
         envs.MujocoVecEnv.num_threads = args.threads  # MuJoCo's batch threads too
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    ckpt = load_checkpoint(args.resume) if args.resume else None
+    ckpt = load_checkpoint(args.resume) if args.resume is not None else None
     run_dir, _ = run_folder(args)
     run_name = os.path.basename(os.path.normpath(run_dir))
     N, T = args.num_envs, args.num_steps
@@ -1179,7 +1190,7 @@ def parse_args(argv):
     if preset not in PRESETS:
         raise ValueError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
     args = cli(Args, argv, replace(Args(), preset=preset, **PRESETS[preset]))
-    if args.resume:
+    if args.resume is not None:  # an empty path is refused, not taken for "no --resume"
         ckpt = load_checkpoint(args.resume)
         known = {f for f in Args.__dataclass_fields__}
         saved = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["args"].items() if k in known})

@@ -423,6 +423,12 @@ def test_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path):
     assert p.returncode != 0 and len(p.stderr.strip().splitlines()) == 1, p.stderr
     assert "already holds a run" in p.stderr and "--resume" in p.stderr
     assert _files(tmp_path) == before
+    dead = tmp_path / "dead"  # a run stopped before its first checkpoint: only its TensorBoard log
+    dead.mkdir()
+    (dead / "events.out.tfevents.1.vm.1.0").write_bytes(b"a log")
+    p = _run(*TINY, "--total-timesteps", "128", "--run-dir", str(dead))
+    assert p.returncode != 0 and p.stderr.startswith("error: ") and "left no checkpoint.pt" in p.stderr, p.stderr
+    assert _files(dead) == {"events.out.tfevents.1.vm.1.0": b"a log"}
 
 
 def test_resume_continues_in_the_checkpoints_own_folder(tmp_path):
@@ -853,6 +859,19 @@ def test_grid_driver_stopped_by_a_signal_keeps_its_runs_and_starts_nothing(tmp_p
     assert out.count("start ") == 2 and out.count("stopped ") == 2 and "FAILED" not in out, out
     assert all((l.parent / "checkpoint.pt").exists() for l in logs)  # each run resumes where it stopped
     assert not (tmp_path / "out" / "runs.csv").exists()
+
+
+def test_grid_output_into_a_closed_pipe_leaves_the_driver_supervising(monkeypatch):
+    # `grid.py | head -1`: the driver must outlive its reader, or its runs would go on unsupervised
+    _sys.path.insert(0, _os.path.join(ROOT, "results"))
+    import grid
+    read, write = _os.pipe()
+    _os.close(read)
+    out = _os.fdopen(write, "w")
+    monkeypatch.setattr(_sys, "stdout", out)
+    grid.say("start ...")
+    grid.say("done ...")  # and after it, quietly
+    out.close()  # what was left in the buffer goes nowhere, without an error
 
 
 def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_and_the_fifth_last():
@@ -2248,6 +2267,9 @@ BAD_CLI = [
     ("flowcritic.py", ["--resume", "{inputs}/garbage.pt"]),
     ("flowcritic.py", ["--resume", "{inputs}/ant.pt"]),  # a policy, not a checkpoint
     ("flowcritic.py", ["--init-from", "{inputs}/garbage.pt"]),
+    ("flowcritic.py", ["--resume", ""]),  # an empty $CKPT: not a fresh run in the current folder
+    ("flowcritic.py", ["--resume", "{inputs}/partial.pt"]),  # the format's mark, nothing else
+    ("flowcritic.py", ["--init-from", "{inputs}/partial.pt"]),
     ("flowcritic.py", ["--env", "Hopper", "--init-from", "{inputs}/ant.pt"]),  # another task's actor
     ("flowcritic.py", ["--init-std", "0"]),
     ("flowcritic.py", ["--mirror-coef", "-1"]),
@@ -2255,6 +2277,8 @@ BAD_CLI = [
     ("flowcritic.py", ["--env", "CartPole-v1"]),  # discrete actions
     ("results/grid.py", ["--tasks", "Nope"]),
     ("results/grid.py", ["--jobs", "two"]),
+    ("results/grid.py", ["--steps", "16"]),  # a quick grid into the repository's results/ and runs/grid/
+    ("results/grid.py", ["--extra", "--num-envs 2", "--out", "{tmp}"]),  # its runs still in runs/grid/
     ("results/go2_tracking.py", ["--cmd", "0.5", "0"]),
     ("results/go2_tracking.py", ["--cmd", "nan", "0", "0"]),
     ("results/go2_tracking.py", ["--env-kwargs", '{"history": 3}']),  # the policy's own history is used
@@ -2267,6 +2291,7 @@ def _bad_inputs(tmp_path_factory):
     folder = tmp_path_factory.mktemp("bad_inputs")
     (folder / "garbage.pt").write_bytes(b"\x00not a policy" * 100)
     (folder / "notes.txt").write_text("a file, not a folder\n")
+    torch.save({"format": _dfc.CHECKPOINT_FORMAT}, folder / "partial.pt")
     ant_meta = {"format": "flowcritic-policy/1", "env": "Ant", "obs_dim": 105, "act_dim": 8}
     _dfc.export_policy(str(folder / "ant.pt"), _dfc.Actor(105, 8, (8,)), _dfc.Normalizer(105), ant_meta)
     return folder
@@ -2308,18 +2333,36 @@ def test_bad_cli_input_is_refused(case, _bad_cli_runs):
     assert shared_untouched  # nor in the inputs or assets/ (checked once, after every case has run)
 
 
-@pytest.mark.parametrize("program", ["flowcritic.py", "toy.py", "go2_deploy.py"])
-def test_output_into_a_closed_pipe_ends_without_a_traceback(program):
+@pytest.mark.parametrize("program, argv", [
+    ("flowcritic.py", ["--help"]), ("toy.py", ["--help"]), ("go2_deploy.py", ["--help"]),
+    ("envs.py", ["--bench", "--env", "Hopper", "--num-envs", "2", "--steps", "2", "--gym-envs", "1", "--rounds", "1",
+                 "--threads", "1"])])
+def test_output_into_a_closed_pipe_ends_without_a_traceback(program, argv):
     """`python X --help | head -1`: the reader gone before the output is written ends the program quietly
     (SIGPIPE, as Unix tools), not with a BrokenPipeError traceback."""
     read, write = _os.pipe()
     _os.close(read)  # the reader is gone before the program writes: every write fails
     try:
-        p = _sp.run([_sys.executable, str(_DROOT / program), "--help"], stdout=write, stderr=_sp.PIPE, text=True,
+        p = _sp.run([_sys.executable, str(_DROOT / program), *argv], stdout=write, stderr=_sp.PIPE, text=True,
                     timeout=120)
     finally:
         _os.close(write)
     assert "Traceback" not in p.stderr and "BrokenPipeError" not in p.stderr, p.stderr[-2000:]
+
+
+def test_distribution_script_builds_the_task_with_the_runs_env_kwargs(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    assert _run(*TINY, "--env-kwargs", '{"frame_skip": 2, "healthy_reward": 0.5}', "--total-timesteps", "128",
+                "--run-dir", str(run)).returncode == 0
+    _sys.path.insert(0, _os.path.join(ROOT, "results"))
+    import distribution
+    made, make = [], distribution.envs.make
+    monkeypatch.setattr(distribution.envs, "make", lambda *a, **kw: made.append(kw) or make(*a, **kw))
+    monkeypatch.setattr(_sys, "argv", ["distribution.py", "--ckpt", str(run / "checkpoint.pt"), "--states", "2",
+                                       "--rollouts", "2", "--horizon", "4", "--samples", "8", "--out", str(tmp_path)])
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    distribution.main()
+    assert made and all((kw["frame_skip"], kw["healthy_reward"]) == (2, 0.5) for kw in made), made
 
 
 def test_distribution_script_runs_and_keeps_its_outputs(tmp_path):

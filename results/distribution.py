@@ -57,7 +57,7 @@ def main():
     torch.manual_seed(a.seed)
     torch.set_num_threads(1)
 
-    env = envs.make(args.env, 16, seed=a.seed + 777)
+    env = envs.make(args.env, 16, seed=a.seed + 777, **json.loads(args.env_kwargs))  # the task as trained
     actor = fc.Actor(env.obs_dim, env.act_dim, args.actor_hidden)
     actor.load_state_dict(ckpt["actor"])
     critic = fc.FlowCritic(env.critic_obs_dim, args)
@@ -83,7 +83,7 @@ def main():
     cobs = torch.cat(cobs)[: a.states]
 
     # Monte-Carlo: every state in `rollouts` envs, the stochastic policy, termination ends the return
-    mc = envs.make(args.env, a.states * a.rollouts, seed=a.seed + 999)
+    mc = envs.make(args.env, a.states * a.rollouts, seed=a.seed + 999, **json.loads(args.env_kwargs))
     mc.max_episode_steps = 10**9  # no time limit: the critic bootstraps through time limits
     obs = mc.set_state(np.repeat(qpos, a.rollouts, 0), np.repeat(qvel, a.rollouts, 0))
     ret = torch.zeros(a.states * a.rollouts, dtype=torch.float64)

@@ -13,6 +13,7 @@ import csv
 import fcntl
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -22,6 +23,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant", "Humanoid")
+STEPS = 1_000_000  # env steps per run
 RUN_COLUMNS = ("env", "critic", "variant", "seed", "steps", "eval_return", "train_return", "wall_s", "sps",
                "commit", "cpu", "bf16")
 CURVE_COLUMNS = ("env", "critic", "variant", "seed", "step", "eval_return")
@@ -79,6 +81,14 @@ def append_csv(path, columns, rows):
         w.writerows(rows)
 
 
+def say(text):
+    """print, except that a reader gone (`| head`) leaves the grid supervising its runs, quietly."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:  # the Python docs' recipe: stdout onto /dev/null, so that no later write fails
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 def key(row):
     return row["env"], row["critic"], row["variant"], int(row["seed"])
 
@@ -124,7 +134,7 @@ def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
     done = {key(r) for r in read_csv(os.path.join(out, "runs.csv"))}
     todo = [j for j in jobs if j not in done]
     todo.sort(key=lambda j: not os.path.isfile(os.path.join(run_dir_of(j, runs_dir), "checkpoint.pt")))  # resume first
-    print(f"{len(jobs) - len(todo)} of {len(jobs)} runs done; {len(todo)} to run, {n_jobs} at a time", flush=True)
+    say(f"{len(jobs) - len(todo)} of {len(jobs)} runs done; {len(todo)} to run, {n_jobs} at a time")
     running, stop = {}, []
 
     def on_signal(signum, frame):  # stop: the runs write their checkpoints, nothing new starts
@@ -142,7 +152,7 @@ def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
             os.makedirs(run_dir, exist_ok=True)
             log = open(os.path.join(run_dir, "stdout.log"), "a")
             cmd = command(job, run_dir, steps, extra)
-            print(f"start {' '.join(map(str, job))}: {' '.join(cmd[1:])}", flush=True)
+            say(f"start {' '.join(map(str, job))}: {' '.join(cmd[1:])}")
             running[job] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT), run_dir, log, time.time())
         time.sleep(0.5)
         for job, (p, run_dir, log, t0) in list(running.items()):
@@ -152,15 +162,15 @@ def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
             del running[job]
             if p.returncode == 0 and os.path.isfile(os.path.join(run_dir, "summary.json")):
                 row = record(job, run_dir, out)
-                print(f"done  {' '.join(map(str, job))}: eval {row['eval_return']} train {row['train_return']} "
-                      f"in {time.time() - t0:.0f}s", flush=True)
+                say(f"done  {' '.join(map(str, job))}: eval {row['eval_return']} train {row['train_return']} "
+                    f"in {time.time() - t0:.0f}s")
             elif p.returncode in (128 + signal.SIGINT, 128 + signal.SIGTERM):  # stopped with a checkpoint
-                print(f"stopped {' '.join(map(str, job))}: it resumes from its checkpoint", flush=True)
+                say(f"stopped {' '.join(map(str, job))}: it resumes from its checkpoint")
                 stop.append(p.returncode - 128)  # someone wants the cores: start nothing new
             else:
-                print(f"FAILED {' '.join(map(str, job))} (exit {p.returncode}), see {run_dir}/stdout.log", flush=True)
+                say(f"FAILED {' '.join(map(str, job))} (exit {p.returncode}), see {run_dir}/stdout.log")
     if stop:
-        print("grid stopped; run the same command again to go on", flush=True)
+        say("grid stopped; run the same command again to go on")
         sys.exit(128 + stop[0])
 
 
@@ -306,7 +316,7 @@ def report(out, readme):
             a, b = text.index(begin) + len(begin), text.index(end)
             with open(readme, "w") as f:
                 f.write(text[:a] + "\n" + md + "\n" + text[b:])
-    print(md)
+    say(md)
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -322,16 +332,25 @@ def main():
     p.add_argument("--runs-dir", default=os.path.join(ROOT, "runs", "grid"), help="run folders (checkpoints)")
     p.add_argument("--readme", help="README whose table is rebuilt ('' = none; default: the repository's, "
                    "when --out is the repository's results/)")
-    p.add_argument("--steps", type=int, default=1_000_000, help="env steps per run")
+    p.add_argument("--steps", type=int, default=STEPS, help="env steps per run")
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     p.add_argument("--seeds", type=int, default=5, help="seeds of flow and mse (the baselines get min(3, this))")
     p.add_argument("--only", nargs="+", default=list(PARTS), choices=PARTS, help="parts of the grid to run")
     p.add_argument("--extra", default="", help="extra flowcritic.py flags for new runs (e.g. for a quick test)")
-    a = p.parse_args()
+    try:
+        a = p.parse_args()
+    except BrokenPipeError:  # --help into a closed pipe
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(0)
     if a.readme is None:  # another --out is another grid: it must not rewrite this repository's table
         a.readme = os.path.join(ROOT, "README.md") if os.path.abspath(a.out) == os.path.join(ROOT, "results") else ""
     if a.jobs < 1 or a.steps < 1 or a.seeds < 1:
         sys.exit("error: --jobs, --steps and --seeds must be >= 1")
+    repo = {os.path.join(ROOT, "results"), os.path.join(ROOT, "runs", "grid")}
+    if (a.steps != STEPS or a.extra) and not a.report and repo & {os.path.abspath(a.out), os.path.abspath(a.runs_dir)}:
+        # a run's key is its task, critic, variant and seed: other runs there would pass for the grid's
+        sys.exit(f"error: --steps and --extra make runs unlike the grid's ({STEPS:,} steps, no extra flags): "
+                 f"give them their own --out and --runs-dir")
     if not os.path.isdir(a.out) or not os.access(a.out, os.W_OK):
         sys.exit(f"error: --out {a.out} is not a writable folder")
     if not a.report:
@@ -341,7 +360,7 @@ def main():
         except OSError:
             sys.exit(f"error: another grid.py is running on {a.out}")
         jobs = grid(tuple(a.tasks), range(1, a.seeds + 1), range(1, min(3, a.seeds) + 1), a.only)
-        run_grid(jobs, a.out, a.runs_dir, a.steps, a.extra.split(), a.jobs)
+        run_grid(jobs, a.out, a.runs_dir, a.steps, shlex.split(a.extra), a.jobs)
     report(a.out, a.readme)
 
 
