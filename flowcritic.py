@@ -1044,7 +1044,8 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                 ev = f" eval {eval_ret:.1f} ({t_eval:.1f}s)" if eval_ret is not None else ""
                 print(f"iter {iteration}/{num_iterations} step {global_step} return {ret_s}{ev} SPS {sps} "
                       f"(collect {t_learn - t_collect:.2f}s learn {now - t_learn - t_eval:.2f}s) "
-                      f"v_loss {scalars['losses/value_loss']:.4f} cov {scalars['charts/cov_mean']:.3f} "
+                      f"v_loss {scalars['losses/value_loss']:.4f} "
+                      + (f"cov {scalars['charts/cov_mean']:.3f} " if kappa is not None else "")
                       + "".join(f"{k} {v:.3g} " for k, v in metrics.items()) + f"ETA {eta / 60:.1f} min", flush=True)
             if iteration % args.checkpoint_every == 0 or iteration == num_iterations or stop or (
                     args.keep_every and iteration % args.keep_every == 0):

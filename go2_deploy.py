@@ -819,7 +819,7 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
               "segments": [{k: r[k] for k in ("cmd", "vel", "abs_err")} for r in rows],
               "inference_ms_p50": None if p50 is None else round(float(p50), 4),
               "inference_ms_p99": None if p99 is None else round(float(p99), 4), "overruns": overruns,
-              "torque_peak": round(torque_peak, 4),
+              "torque_peak": round(torque_peak, 4) if torque_steps else None,  # None: nothing after the transient
               "torque_at_limit": round(torque_at_limit / torque_steps, 4) if torque_steps else None}
     if step_under:
         result["steps_climbed"] = steps_climbed
@@ -840,12 +840,14 @@ def print_runs_table(runs, args):
     for name, seed, r in runs:
         errs = " | ".join(" ".join(f"{e:6.2f}" if e is not None else f"{'-':>6}" for e in s["abs_err"])
                           for s in r["segments"])
-        print(f"{name:>20} {seed:>4} | {'yes' if r['fell'] else 'no':^4} | {r['torque_peak']:6.2f} |"
+        peak = f"{r['torque_peak']:6.2f}" if r["torque_peak"] is not None else f"{'-':>6}"
+        print(f"{name:>20} {seed:>4} | {'yes' if r['fell'] else 'no':^4} | {peak} |"
               + (f" {r['steps_climbed']:^5} |" if stairs else "") + f" {errs}")
     falls = sum(r["fell"] for *_, r in runs)
     print(f"(torque peak: the largest |PD torque| / torque limit before the clip, after the first "
           f"{TRANSIENT_S:g} s and until a fall, > 1 = clipped; "
-          f"mean |error| over each command segment after its first {TRANSIENT_S:g} s, body frame, m/s and rad/s; "
+          f"mean |error| over each command segment after its first {TRANSIENT_S:g} s (half of a shorter one), "
+          f"body frame, m/s and rad/s; "
           f"terrain {args.terrain}" + (f", rise {args.rise:g} m" if stairs else "") + f"); falls {falls}/{len(runs)}")
     if stairs:
         climbed = [r["steps_climbed"] for *_, r in runs]

@@ -2233,6 +2233,7 @@ BAD_CLI = [
     ("toy.py", ["--grid", "100000"]),  # 10^10 states
     ("toy.py", ["--threads", "100000"]),
     ("toy.py", ["--quick", "--out", "{tmp}"]),  # holds toy.png
+    ("toy.py", ["--quick", "--out", "{inputs}", "--overwrite"]),  # its toy.png is a folder
     ("toy.py", ["--out", "{inputs}/notes.txt/figures"]),
     ("toy.py", ["--steps", "many"]),
     ("flowcritic.py", ["--env", "NoSuchEnv"]),
@@ -2292,6 +2293,7 @@ def _bad_inputs(tmp_path_factory):
     (folder / "garbage.pt").write_bytes(b"\x00not a policy" * 100)
     (folder / "notes.txt").write_text("a file, not a folder\n")
     torch.save({"format": _dfc.CHECKPOINT_FORMAT}, folder / "partial.pt")
+    (folder / "toy.png").mkdir()
     ant_meta = {"format": "flowcritic-policy/1", "env": "Ant", "obs_dim": 105, "act_dim": 8}
     _dfc.export_policy(str(folder / "ant.pt"), _dfc.Actor(105, 8, (8,)), _dfc.Normalizer(105), ant_meta)
     return folder

@@ -136,6 +136,8 @@ def check_args(args):
     if importlib.util.find_spec("matplotlib") is None:
         raise ValueError("toy.py draws its figure with matplotlib: pip install matplotlib")
     path = os.path.join(args.out, "toy.png")
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise ValueError(f"{path} is not a file; choose another --out")
     if os.path.exists(path) and not args.overwrite:
         raise ValueError(f"{path} exists; pass --overwrite to replace it, or choose another --out")
     folder = args.out
