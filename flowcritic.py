@@ -75,6 +75,10 @@ class Args:
     """weight of a left-right mirror loss on the actor mean, mean (mu(M s) - M mu(s))^2 with the target M mu(s)
     held fixed (Yu et al. 2018; rsl_rl's symmetry mirror_loss_coeff), for tasks with a mirror (the Go2 tasks);
     not in the paper: 0, off"""
+    mirror_augment: bool = False
+    """rsl_rl's symmetry data augmentation: every minibatch's samples also enter the PPO loss mirrored (M s, M a,
+    the same advantage, weight and old log-probability); the critic trains on the collected states only. Not in
+    the paper; for tasks with a mirror"""
     max_grad_norm: float = 1.0
     """gradient-norm clip, applied to actor and critic separately"""
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -658,8 +662,8 @@ def check_args(args):
     except Exception:
         raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
     envs.check_make(args.env, args.num_envs, seed=args.seed, **kw)
-    need(args.mirror_coef == 0 or hasattr(envs.TASKS.get(args.env), "mirror_maps"),
-         f"--mirror-coef needs a task with a left-right mirror "
+    need((args.mirror_coef == 0 and not args.mirror_augment) or hasattr(envs.TASKS.get(args.env), "mirror_maps"),
+         f"--mirror-coef and --mirror-augment need a task with a left-right mirror "
          f"({', '.join(k for k, c in envs.TASKS.items() if hasattr(c, 'mirror_maps'))}), got --env {args.env}")
     if args.init_from is not None and args.resume is None:  # a resumed run was initialised at its start
         env = envs.make(args.env, 1, seed=args.seed, **kw)
@@ -783,7 +787,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
         if args.eval_every else None
     obs_dim, cobs_dim, act_dim = env.obs_dim, env.critic_obs_dim, env.act_dim
     act_low, act_high = env.action_low.to(device), env.action_high.to(device)
-    if args.mirror_coef:
+    if args.mirror_coef or args.mirror_augment:
         mirror = [torch.as_tensor(m, device=device, dtype=torch.long if i % 2 == 0 else torch.float32)
                   for i, m in enumerate(env.mirror_maps())]  # obs index, obs sign, action index, action sign
     bf16, bf16_speedup = args.bf16 == "on", None
@@ -972,7 +976,14 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                     mb_adv = b_adv[mb]
                     if args.norm_adv:
                         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                    pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
+                    if args.mirror_augment:  # rsl_rl: the old log-probability of the mirrored sample is the sample's
+                        m_obs = obs_buf.reshape(-1, obs_dim)[mb][:, mirror[0]] * mirror[1]
+                        m_dist = actor.dist(obs_norm(m_obs) if args.norm_obs else m_obs)
+                        m_logratio = m_dist.log_prob(b_act[mb][:, mirror[2]] * mirror[3]).sum(-1) - b_logp[mb]
+                        pg_loss = weighted_ppo_loss(torch.cat([logratio, m_logratio]), mb_adv.repeat(2),
+                                                    weights[mb].repeat(2), args.clip_coef)
+                    else:
+                        pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
                     if args.mirror_coef:  # the mirrored state's mean against the mirror of this state's mean
                         mirrored = obs_buf.reshape(-1, obs_dim)[mb][:, mirror[0]] * mirror[1]
                         mu = actor.mean(obs_norm(mirrored) if args.norm_obs else mirrored)

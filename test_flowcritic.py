@@ -1432,7 +1432,10 @@ def test_go2_mirror_maps_are_the_mirrored_robots_observation_and_action():
     env.close()
 
 
-def test_mirror_loss_makes_the_actor_symmetric(tmp_path):
+@pytest.mark.parametrize("symmetry, epochs, bound", [
+    ({"mirror_coef": 100.0}, 10, 0.6),  # measured: 0.64-0.68 against 1.55
+    ({"mirror_augment": True}, 30, 0.85)])  # a weaker pull, through the advantages: 1.10 against 1.56
+def test_mirror_loss_and_augmentation_make_the_actor_symmetric(tmp_path, symmetry, epochs, bound):
     import envs
     env = envs.make("Go2", num_envs=64, seed=3, history=2)
     index, sign, a_index, a_sign = (torch.as_tensor(m) for m in env.mirror_maps())
@@ -1440,15 +1443,15 @@ def test_mirror_loss_makes_the_actor_symmetric(tmp_path):
     for _ in range(5):
         obs, *_ = env.step(torch.randn(64, 12) * 0.3)
     asym = {}  # mean |mu(M s) - M mu(s)| relative to mean |mu(s)|, over states the run did not train on
-    for coef in (0.0, 100.0):
-        fc.train(_tiny_args(tmp_path / str(coef), env="Go2", env_kwargs='{"history": 2}', num_envs=8, num_steps=16,
-                            update_epochs=10, learning_rate=3e-3, max_grad_norm=100.0, mirror_coef=coef), quiet=True)
-        policy = torch.jit.load(str(tmp_path / str(coef) / "policy.pt"))
+    for name, kw in (("plain", {}), ("symmetric", symmetry)):
+        fc.train(_tiny_args(tmp_path / name, env="Go2", env_kwargs='{"history": 2}', num_envs=8, num_steps=16,
+                            update_epochs=epochs, learning_rate=3e-3, max_grad_norm=100.0, **kw), quiet=True)
+        policy = torch.jit.load(str(tmp_path / name / "policy.pt"))
         with torch.no_grad():
             mu = policy(obs)
-            asym[coef] = ((policy(obs[:, index] * sign.float()) - mu[:, a_index] * a_sign.float()).abs().mean()
+            asym[name] = ((policy(obs[:, index] * sign.float()) - mu[:, a_index] * a_sign.float()).abs().mean()
                           / mu.abs().mean()).item()
-    assert asym[100.0] < 0.6 * asym[0.0], asym  # measured: 0.68 against 1.57
+    assert asym["symmetric"] < bound * asym["plain"], asym
 
 
 def test_go2_feet_air_time_pays_air_time_past_its_target_at_each_touchdown():
@@ -2275,6 +2278,7 @@ BAD_CLI = [
     ("flowcritic.py", ["--init-std", "0"]),
     ("flowcritic.py", ["--mirror-coef", "-1"]),
     ("flowcritic.py", ["--mirror-coef", "0.1"]),  # Hopper has no left-right mirror
+    ("flowcritic.py", ["--mirror-augment"]),
     ("flowcritic.py", ["--env", "CartPole-v1"]),  # discrete actions
     ("results/grid.py", ["--tasks", "Nope"]),
     ("results/grid.py", ["--jobs", "two"]),
