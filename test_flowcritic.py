@@ -2061,6 +2061,8 @@ def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad
     assert all(g["objective"] and g["envs"] == 6 and g["return_se"] >= 0 for g in goal)
     assert goal[0]["return"] > 0.5 and goal[1]["return"] < 0.7 * goal[0]["return"], goal
     assert goal[1]["falls_per_1000_steps"] > goal[0]["falls_per_1000_steps"]
+    # the mirror loss of the shipped one-sided policy (README, "Left-right symmetry": ~10), against its action size
+    assert 1.0 < goal[0]["mirror_loss"] < 100 * goal[0]["mean_abs_action"] ** 2, goal[0]
     for bad in (["--split", "nope"], ["--steps", "50"], ["--policy", __file__], ["--action-noise", "-1"],
                 ["--env-kwargs", "[1]"], ["--env-kwargs", '{"nope": 1}'], ["--objective", "--cmd", "0", "0", "0"],
                 ["--objective", "--steps", "600"]):

@@ -21,7 +21,9 @@ standing still earns under --cmd:
 ending episodes (no time limit, as training bootstraps it), and the mean discounted return sum_k gamma^k r_(t+k)
 (gamma 0.99, stopped at a fall) from every state visited after the first 2 s, over a lookahead of 500 steps
 (gamma^500 < 0.007), with its standard error over the robots. With --action-noise at a run's exploration std it
-is the stochastic policy's objective, so two snapshots of one run show whether its updates raised it:
+is the stochastic policy's objective, so two snapshots of one run show whether its updates raised it. It also
+gives flowcritic.py --mirror-coef's loss, mean (pi(M s) - M pi(s))^2 of the deterministic policy, on every
+10th of those states:
 
     python results/go2_tracking.py --objective --task Go2Clutter --envs 128 --steps 800 --env-kwargs '{...}'
 """
@@ -44,15 +46,22 @@ LOOKAHEAD, GAMMA = 500, 0.99
 def objective(a, env, policy):
     """--objective: the mean discounted return over the states visited after the first 2 s (see the docstring)."""
     gen = torch.Generator().manual_seed(a.seed)
-    obs, rewards, falls, terms = env.reset(), [], [], []
+    obs, rewards, falls, terms, states = env.reset(), [], [], [], []
     with torch.no_grad():
         for t in range(a.steps):
             action = policy(obs)
+            if t >= 100 and t % 10 == 0:
+                states.append(obs.clone())
             obs, r, terminated, _, info = env.step(action + a.action_noise * torch.randn(action.shape, generator=gen))
             rewards.append(r.numpy().astype(np.float64))
             falls.append(terminated.numpy())
             if t >= 100:
                 terms.append(info["reward_terms"])
+        # flowcritic.py --mirror-coef's loss on these states: mean (pi(M s) - M pi(s))^2, pi the policy's mean
+        index, sign, a_index, a_sign = (torch.as_tensor(m) for m in env.mirror_maps())
+        s = torch.cat(states)
+        mu = policy(s)
+        mirror_loss = (policy(s[:, index] * sign.to(s.dtype)) - mu[:, a_index] * a_sign.to(s.dtype)).pow(2).mean()
     ret, returns = np.zeros(a.envs), []
     for r, fell in zip(reversed(rewards), reversed(falls)):  # G_t = r_t + gamma G_(t+1), 0 after a fall
         ret = r + GAMMA * ret * ~fell
@@ -65,6 +74,7 @@ def objective(a, env, policy):
                       "return_se": round(float(per_robot.std(ddof=1) / np.sqrt(a.envs)), 4),
                       "reward_per_step": round(float(np.mean(rewards[100:])), 5),
                       "falls_per_1000_steps": round(1000 * float(np.mean(falls)), 3),
+                      "mirror_loss": round(float(mirror_loss), 4), "mean_abs_action": round(float(mu.abs().mean()), 4),
                       "reward_terms": {k: round(float(np.mean([d[k] for d in terms])), 5)
                                        for k in terms[0] if any(d[k] for d in terms)}}))
 
