@@ -976,18 +976,17 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
                     mb_adv = b_adv[mb]
                     if args.norm_adv:
                         mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                    if args.mirror_augment:  # rsl_rl: the old log-probability of the mirrored sample is the sample's
+                    if args.mirror_coef or args.mirror_augment:  # the policy at the mirrored states M s
                         m_obs = obs_buf.reshape(-1, obs_dim)[mb][:, mirror[0]] * mirror[1]
                         m_dist = actor.dist(obs_norm(m_obs) if args.norm_obs else m_obs)
+                    if args.mirror_augment:  # rsl_rl: the old log-probability of the mirrored sample is the sample's
                         m_logratio = m_dist.log_prob(b_act[mb][:, mirror[2]] * mirror[3]).sum(-1) - b_logp[mb]
                         pg_loss = weighted_ppo_loss(torch.cat([logratio, m_logratio]), mb_adv.repeat(2),
                                                     weights[mb].repeat(2), args.clip_coef)
                     else:
                         pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
                     if args.mirror_coef:  # the mirrored state's mean against the mirror of this state's mean
-                        mirrored = obs_buf.reshape(-1, obs_dim)[mb][:, mirror[0]] * mirror[1]
-                        mu = actor.mean(obs_norm(mirrored) if args.norm_obs else mirrored)
-                        mirror_loss = (mu - dist.mean.detach()[:, mirror[2]] * mirror[3]).pow(2).mean()
+                        mirror_loss = (m_dist.mean - dist.mean.detach()[:, mirror[2]] * mirror[3]).pow(2).mean()
                         pg_loss = pg_loss + args.mirror_coef * mirror_loss
                     entropy = dist.entropy().sum(-1).mean()
                     # Critic and actor share no parameters: one backward pass gives each its own gradient.

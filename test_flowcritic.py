@@ -1432,25 +1432,28 @@ def test_go2_mirror_maps_are_the_mirrored_robots_observation_and_action():
     env.close()
 
 
-@pytest.mark.parametrize("symmetry, epochs, bound", [
-    ({"mirror_coef": 100.0}, 10, 0.6),  # measured: 0.64-0.68 against 1.55
-    ({"mirror_augment": True}, 30, 0.85)])  # a weaker pull, through the advantages: 1.10 against 1.56
-def test_mirror_loss_and_augmentation_make_the_actor_symmetric(tmp_path, symmetry, epochs, bound):
+@pytest.mark.parametrize("symmetry, epochs, seeds, bound", [
+    ({"mirror_coef": 100.0}, 10, (1,), 0.6),  # measured: 0.64-0.68 against 1.55
+    # a weaker pull, through the advantages, that varies by seed (0.70-0.95 of plain on seeds 1-5): three seeds
+    ({"mirror_augment": True}, 30, (1, 2, 3), 0.9)])
+def test_mirror_loss_and_augmentation_make_the_actor_symmetric(tmp_path, symmetry, epochs, seeds, bound):
     import envs
     env = envs.make("Go2", num_envs=64, seed=3, history=2)
     index, sign, a_index, a_sign = (torch.as_tensor(m) for m in env.mirror_maps())
     obs = env.reset()
     for _ in range(5):
         obs, *_ = env.step(torch.randn(64, 12) * 0.3)
-    asym = {}  # mean |mu(M s) - M mu(s)| relative to mean |mu(s)|, over states the run did not train on
-    for name, kw in (("plain", {}), ("symmetric", symmetry)):
-        fc.train(_tiny_args(tmp_path / name, env="Go2", env_kwargs='{"history": 2}', num_envs=8, num_steps=16,
-                            update_epochs=epochs, learning_rate=3e-3, max_grad_norm=100.0, **kw), quiet=True)
-        policy = torch.jit.load(str(tmp_path / name / "policy.pt"))
-        with torch.no_grad():
-            mu = policy(obs)
-            asym[name] = ((policy(obs[:, index] * sign.float()) - mu[:, a_index] * a_sign.float()).abs().mean()
-                          / mu.abs().mean()).item()
+    asym = {"plain": 0.0, "symmetric": 0.0}  # mean |mu(M s) - M mu(s)| / mean |mu(s)| on states no run trained on
+    for seed in seeds:
+        for name, kw in (("plain", {}), ("symmetric", symmetry)):
+            run = tmp_path / f"{name}{seed}"
+            fc.train(_tiny_args(run, env="Go2", env_kwargs='{"history": 2}', num_envs=8, num_steps=16, seed=seed,
+                                update_epochs=epochs, learning_rate=3e-3, max_grad_norm=100.0, **kw), quiet=True)
+            policy = torch.jit.load(str(run / "policy.pt"))
+            with torch.no_grad():
+                mu = policy(obs)
+                asym[name] += ((policy(obs[:, index] * sign.float()) - mu[:, a_index] * a_sign.float()).abs().mean()
+                               / mu.abs().mean()).item() / len(seeds)
     assert asym["symmetric"] < bound * asym["plain"], asym
 
 

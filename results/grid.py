@@ -337,11 +337,7 @@ def main():
     p.add_argument("--seeds", type=int, default=5, help="seeds of flow and mse (the baselines get min(3, this))")
     p.add_argument("--only", nargs="+", default=list(PARTS), choices=PARTS, help="parts of the grid to run")
     p.add_argument("--extra", default="", help="extra flowcritic.py flags for new runs (e.g. for a quick test)")
-    try:
-        a = p.parse_args()
-    except BrokenPipeError:  # --help into a closed pipe
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        sys.exit(0)
+    a = p.parse_args()
     if a.readme is None:  # another --out is another grid: it must not rewrite this repository's table
         a.readme = os.path.join(ROOT, "README.md") if os.path.abspath(a.out) == os.path.join(ROOT, "results") else ""
     if a.jobs < 1 or a.steps < 1 or a.seeds < 1:
