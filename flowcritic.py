@@ -77,7 +77,8 @@ class Args:
     not in the paper: 0, off"""
     mirror_augment: bool = False
     """rsl_rl's symmetry data augmentation: every minibatch's samples also enter the PPO loss mirrored (M s, M a,
-    the same advantage, weight and old log-probability); the critic trains on the collected states only. Not in
+    the same advantage, weight and old log-probability); the critic trains on the collected states only (rsl_rl
+    fits its value at the mirrored states too; here the flow loss of Eq. 18-19 stays as Algorithm 1 has it). Not in
     the paper; for tasks with a mirror"""
     max_grad_norm: float = 1.0
     """gradient-norm clip, applied to actor and critic separately"""
