@@ -1434,7 +1434,9 @@ def test_go2_mirror_maps_are_the_mirrored_robots_observation_and_action():
 
 @pytest.mark.parametrize("symmetry, epochs, seeds, bound", [
     ({"mirror_coef": 100.0}, 10, (1,), 0.6),  # measured: 0.64-0.68 against 1.55
-    # a weaker pull, through the advantages, that varies by seed (0.70-0.95 of plain on seeds 1-5): three seeds
+    # a weaker pull, through the advantages, that varies by seed (0.62-0.97 of plain on seeds 1-20, mean 0.77, AMD
+    # EPYC): the mean of three seeds, whose spread (~0.05) puts 0.9 ~2.6 spreads away on a CPU whose other float
+    # rounding draws other trajectories
     ({"mirror_augment": True}, 30, (1, 2, 3), 0.9)])
 def test_mirror_loss_and_augmentation_make_the_actor_symmetric(tmp_path, symmetry, epochs, seeds, bound):
     import envs
