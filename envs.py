@@ -388,7 +388,7 @@ class MujocoVecEnv:
     def export_metadata(self):
         return {}
 
-    _curriculum = ()  # names of the per-env arrays a curriculum keeps (its levels)
+    _curriculum = ()  # names of the arrays a curriculum keeps (its per-env levels, a ramp's step count)
 
     def curriculum_state(self):
         """A curriculum's per-env state, kept in a run's checkpoint so that a resumed run goes on from it."""
@@ -1138,6 +1138,12 @@ class Go2(MujocoVecEnv):
     # (every quantity at one end of its range, each end with chance 1/2). Uniform draws come near a corner
     # almost never (all 15 within 10 % of an end: 0.2^15 ~ 3e-11), yet a real robot can sit at several edges.
     randomize_corner_prob = 0.0
+    # Our choice, not from the recipes: a curriculum on the randomisation. Over the first randomize_ramp env steps
+    # (summed over envs, as a training run counts them) every drawn quantity and the push speed widen linearly from
+    # the model's own value to the table's full range; 0: the full range from the start. A run from scratch on the
+    # full table stood still for its first ~3M steps where the unrandomised one walked, so the README's chain
+    # switched the table on in a second stage; the ramp is that switch spread over one run.
+    randomize_ramp = 0
     reward_scales = {  # legged_gym convention: each term is scale * term * dt, the sum clipped at 0
         "tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5, "lin_vel_z": -2.0, "ang_vel_xy": -0.05,
         "orientation": -5.0, "torques": -2e-4, "dof_acc": -2.5e-7, "action_rate": -0.01,
@@ -1181,6 +1187,7 @@ class Go2(MujocoVecEnv):
     history = 1
 
     positive_options = MujocoVecEnv.positive_options + ("command_resample_steps", "push_interval_steps", "history")
+    _curriculum = ("env_steps",)
 
     @classmethod
     def check_args(cls, num_envs, seed=0, device="cpu", **options):
@@ -1193,6 +1200,9 @@ class Go2(MujocoVecEnv):
                              f"got {options['gait_frequency']}")
         if not 0 <= options.get("gait_swing_hold", cls.gait_swing_hold) < 1:
             raise ValueError(f"{cls.__name__}: gait_swing_hold must be in [0, 1), got {options['gait_swing_hold']}")
+        if options.get("randomize_ramp", cls.randomize_ramp) < 0:
+            raise ValueError(f"{cls.__name__}: randomize_ramp must be >= 0 env steps (0: no ramp), "
+                             f"got {options['randomize_ramp']}")
         if not 0 <= options.get("randomize_corner_prob", cls.randomize_corner_prob) <= 1:
             raise ValueError(f"{cls.__name__}: randomize_corner_prob must be in [0, 1], "
                              f"got {options['randomize_corner_prob']}")
@@ -1220,6 +1230,7 @@ class Go2(MujocoVecEnv):
         self.swing_peak = np.zeros((n, 4))  # highest foot height above the terrain since its last contact
         self.swing_peak_at_touchdown = np.zeros((n, 4))
         self.params = {k: np.zeros(n) for k in GO2_RANDOMIZATION}  # this episode's draw, per env
+        self.env_steps = np.zeros(1)  # steps of all envs so far: randomize_ramp's clock, kept by checkpoints
         super().__init__(num_envs, seed=seed, device=device, **options)
 
         m = self.model
@@ -1237,8 +1248,9 @@ class Go2(MujocoVecEnv):
                    "kp_factor": 1.0, "kd_factor": 1.0, "motor_strength": 1.0,
                    "log10_impratio": np.log10(m.opt.impratio), "elliptic_cone": float(m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC),
                    "contact_softness": 0.0}
+        self.nominal = {k: float(nominal.get(k, 0.0)) for k in GO2_RANDOMIZATION}
         for k, v in self.params.items():  # the model's own values until randomize draws new ones
-            v[:] = nominal.get(k, 0.0)
+            v[:] = self.nominal[k]
         if self.randomize:  # per-env copies of the model and option fields that _randomize_model draws
             for k in ("dof_damping", "dof_frictionloss", "dof_armature", "geom_friction", "geom_solimp", "body_mass",
                       "body_ipos", "opt.impratio", "opt.cone"):
@@ -1363,6 +1375,7 @@ class Go2(MujocoVecEnv):
             if self.batch.step(1):
                 failed |= self.batch.status != 0
         self.target = new_target
+        self.env_steps += self.num_envs
         self._post_physics()
         return np.flatnonzero(failed)
 
@@ -1388,7 +1401,7 @@ class Go2(MujocoVecEnv):
             self._steer(self.steering)
         if self.randomize:
             push = np.flatnonzero(t % self.push_interval_steps == 0)
-            vxy = self.rng.uniform(-self.push_velocity, self.push_velocity, (len(push), 2))
+            vxy = self.rng.uniform(-1, 1, (len(push), 2)) * self.push_velocity * self.randomize_scale
             self.qvel[push, 0:2] = vxy
 
     def _resample_commands(self, rows):
@@ -1470,6 +1483,11 @@ class Go2(MujocoVecEnv):
         xy = self.qpos[:, None, :2] + np.stack([c * px - s * py, s * px + c * py], -1)
         return np.clip(self.qpos[:, 2:3] - 0.3 - self.terrain_height(xy), -1, 1)
 
+    @property
+    def randomize_scale(self):
+        """How far the draws reach from the model's own values towards the table's ends (randomize_ramp)."""
+        return min(1.0, self.env_steps[0] / self.randomize_ramp) if self.randomize_ramp else 1.0
+
     def _randomize_model(self, rows):
         """A new draw of GO2_RANDOMIZATION for envs `rows`, written into their copies of the model."""
         for k, (low, high) in GO2_RANDOMIZATION.items():
@@ -1478,6 +1496,9 @@ class Go2(MujocoVecEnv):
             corner = rows[self.rng.random(len(rows)) < self.randomize_corner_prob]
             for k, (low, high) in GO2_RANDOMIZATION.items():
                 self.params[k][corner] = np.where(self.rng.random(len(corner)) < 0.5, low, high)
+        if (s := self.randomize_scale) < 1:
+            for k, v in self.params.items():
+                v[rows] = self.nominal[k] + s * (v[rows] - self.nominal[k])
         p, m, b = {k: v[rows] for k, v in self.params.items()}, self.model, self.base_id
         self.dof_damping[rows, 6:] = p["joint_damping"][:, None]  # leg joints (dofs 0-5: the free base)
         self.dof_frictionloss[rows, 6:] = p["joint_friction"][:, None]
@@ -1593,7 +1614,7 @@ class Go2Stairs(Go2):
     # legged_gym terrain.curriculum: False keeps every env on its first level,
     # so the hard rises stay in the batch instead of the robots that fail them moving down to the easy ones.
     curriculum = True
-    _curriculum = ("level",)
+    _curriculum = Go2._curriculum + ("level",)
     height_map_res = 0.02
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
@@ -1689,7 +1710,7 @@ class Go2Clutter(Go2):
     clutter_radius, clutter_clear = 2.5, 1.0  # m; 24 obstacles on the 2.5 m disk: ~1.2 per m^2
     clutter_levels, init_max_level = 1, 3
     positive_options = Go2.positive_options + ("clutter_levels",)
-    _curriculum = ("level",)
+    _curriculum = Go2._curriculum + ("level",)
 
     def load_model(self):
         spec = mujoco.MjSpec.from_file(self.xml)

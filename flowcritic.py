@@ -883,6 +883,7 @@ def train(args, max_iterations=None, quiet=False, iter_times=None):
 
     def run_eval():
         t0 = time.time()
+        eval_env.load_curriculum_state(env.curriculum_state())  # a randomisation ramp's clock, levels where sizes match
         ret = evaluate_policy(eval_env, actor, obs_norm if args.norm_obs else None, act_low, act_high)
         eval_history.append((global_step, ret))
         writer.add_scalar("eval/episodic_return", ret, global_step)

@@ -1376,6 +1376,33 @@ def test_go2_corner_draws_put_every_quantity_at_an_end_of_its_range():
         _go2_make("Go2", 2, randomize_corner_prob=1.5)
 
 
+def test_go2_randomize_ramp_widens_the_draws_from_the_model_values_and_resumes():
+    ranges, n = _genvs.GO2_RANDOMIZATION, 200
+    env = _go2_make("Go2", n, randomize=True, randomize_ramp=4 * n, frame_skip=1, push_interval_steps=1)
+    env.reset()  # no step taken yet: every draw is the model's own value, no push
+    assert env.randomize_scale == 0 and all(np.all(env.params[k] == env.nominal[k]) for k in ranges)
+    np.testing.assert_array_equal(env.dof_damping[:, 6], env.nominal["joint_damping"])  # and simulated so
+    env.step(torch.zeros(n, 12))
+    assert 0.2 < np.abs(env.qvel[:, :2]).max() <= 0.25  # the push after a quarter of the ramp: 0.25 of 1 m/s
+    env.step(torch.zeros(n, 12))  # 2n of the ramp's 4n steps: half way
+    assert env.randomize_scale == 0.5
+    env._reset_rows(np.arange(n))
+    for k, (low, high) in ranges.items():  # within half of the way from the model's value to each end, and spread
+        dev, half = env.params[k] - env.nominal[k], 0.5 * np.array([low - env.nominal[k], high - env.nominal[k]])
+        assert np.all((dev >= half[0] - 1e-12) & (dev <= half[1] + 1e-12)) and np.ptp(dev) > 0.3 * np.ptp(half), k
+    np.testing.assert_array_equal(env.dof_damping[:, 6], env.params["joint_damping"])
+    state = env.curriculum_state()  # a checkpoint keeps the ramp's clock
+    resumed = _go2_make("Go2", n, randomize=True, randomize_ramp=4 * n, frame_skip=1)
+    resumed.load_curriculum_state(state)
+    assert resumed.randomize_scale == 0.5
+    for _ in range(3):
+        env.step(torch.zeros(n, 12))
+    env._reset_rows(np.arange(n))  # past the ramp: the whole table, as without one
+    assert env.randomize_scale == 1 and all(np.ptp(env.params[k]) > 0.6 * (hi - lo) for k, (lo, hi) in ranges.items())
+    with pytest.raises(ValueError, match="randomize_ramp must be >= 0"):
+        _go2_make("Go2", 2, randomize_ramp=-1)
+
+
 def test_go2_history_frames_are_the_observations_the_policy_saw():
     import envs
     env = envs.make("Go2", num_envs=6, seed=0, history=3, max_episode_steps=4)  # noise on, resets at step 4
