@@ -46,6 +46,9 @@ MIN_BASE_HEIGHT = 0.15  # m above the floor; on stairs above the lowest tread un
 DAMPING_KD = 1.0  # N*m*s/rad; damping mode is kp = 0 with this kd, as in Unitree's damping mode
 FALL_HOLD_S = 1.0  # keep simulating this long in damping mode after a fall, then stop
 TRANSIENT_S = 1.0  # left out of each command segment's statistics
+# The README's transfer bars: a segment commanding one axis (vx, vy, wz) tracks it if that axis's mean |error|
+# stays within its bar (m/s, m/s, rad/s) and the run did not fall.
+BARS = (0.1, 0.1, 0.15)
 HEADING_HOLD_GAIN, HEADING_HOLD_MAX = 0.5, 1.0  # --heading-hold: legged_gym's heading command; Go2's yaw range
 DEFAULT_SCRIPT = (  # ((vx, vy, wz), seconds): walk forward, sideways, turn, stop
     ((0.5, 0.0, 0.0), 6.0),
@@ -828,6 +831,16 @@ def simulate(args, policy, meta, variant_name=None, seed=0, quiet=False):
     return json_safe(result)
 
 
+def cells_within_bars(results):
+    """(met, of): the script's segments commanding one axis, in every run of one script (a run that fell has
+    fewer segments; its missing ones count as missed), and those tracked within BARS."""
+    one_axis = lambda s: [i for i, c in enumerate(s["cmd"]) if c]  # noqa: E731
+    script = max((r["segments"] for r in results), key=len)
+    met = sum(not r["fell"] and len(a := one_axis(s)) == 1 and s["abs_err"][a[0]] <= BARS[a[0]]
+              for r in results for s in r["segments"])
+    return met, len(results) * sum(len(one_axis(s)) == 1 for s in script)
+
+
 def print_runs_table(runs, args):
     """One row per run (variant, seed): fall or not, then mean |error| (vx vy wz) per command segment."""
     segs = max((r["segments"] for _, _, r in runs), key=len)  # a run that fell has fewer
@@ -849,6 +862,9 @@ def print_runs_table(runs, args):
           f"mean |error| over each command segment after its first {TRANSIENT_S:g} s (half of a shorter one), "
           f"body frame, m/s and rad/s; "
           f"terrain {args.terrain}" + (f", rise {args.rise:g} m" if stairs else "") + f"); falls {falls}/{len(runs)}")
+    met, total = cells_within_bars([r for *_, r in runs])
+    print(f"one-axis segments tracked within the bars (vx, vy {BARS[0]:g} m/s, wz {BARS[2]:g} rad/s; none in a run "
+          f"that fell): {met} of {total}")
     if stairs:
         climbed = [r["steps_climbed"] for *_, r in runs]
         print(f"steps climbed: mean {np.mean(climbed):.1f} of {STAIRS_STEPS}; "

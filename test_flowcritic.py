@@ -2067,6 +2067,16 @@ def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
     assert strip(as_json) == strip(named) and as_json["segments"]
 
 
+def test_deploy_counts_the_segments_tracked_within_the_bars():
+    seg = lambda cmd, err: {"cmd": cmd, "abs_err": err}  # noqa: E731
+    script = [seg([0.5, 0, 0], [0.09, 0.5, 0.5]), seg([0, 0.4, 0], [0.5, 0.11, 0.5]), seg([0, 0, 0.8], [0.5, 0.5, 0.15]),
+              seg([0, 0, 0], [0, 0, 0]), seg([0.5, 0.4, 0], [0, 0, 0])]  # stand and a mixed command: not counted
+    walked = {"fell": False, "segments": script}
+    fell_late = {"fell": True, "segments": script[:3]}  # fell in the third segment: none of its segments counts
+    assert go2_deploy.cells_within_bars([walked]) == (2, 3)  # vx 0.09 <= 0.1, vy 0.11 > 0.1, wz 0.15 <= 0.15
+    assert go2_deploy.cells_within_bars([walked, fell_late, {"fell": True, "segments": script[:1]}]) == (2, 9)
+
+
 def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad_input():
     script = _gos.path.join(_gos.path.dirname(_gos.path.abspath(__file__)), "results", "go2_tracking.py")
     run = lambda *a: _python(script, *a)
