@@ -1140,9 +1140,8 @@ class Go2(MujocoVecEnv):
     randomize_corner_prob = 0.0
     # Our choice, not from the recipes: a curriculum on the randomisation. Over the first randomize_ramp env steps
     # (summed over envs, as a training run counts them) every drawn quantity and the push speed widen linearly from
-    # the model's own value to the table's full range; 0: the full range from the start. A run from scratch on the
-    # full table stood still for its first ~3M steps where the unrandomised one walked, so the README's chain
-    # switched the table on in a second stage; the ramp is that switch spread over one run.
+    # the model's own value to the table's full range; 0: the full range from the start. The README's chain learned
+    # to walk unrandomised and switched the table on in a second stage; the ramp is that switch spread over one run.
     randomize_ramp = 0
     reward_scales = {  # legged_gym convention: each term is scale * term * dt, the sum clipped at 0
         "tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5, "lin_vel_z": -2.0, "ang_vel_xy": -0.05,
