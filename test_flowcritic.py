@@ -2332,6 +2332,9 @@ BAD_CLI = [
     ("results/go2_tracking.py", ["--cmd", "nan", "0", "0"]),
     ("results/go2_tracking.py", ["--env-kwargs", '{"history": 3}']),  # the policy's own history is used
     ("results/distribution.py", ["--ckpt", "{inputs}/garbage.pt"]),
+    ("results/tb_curves.py", ["{tmp}", "--out", "{tmp}/curves.png"]),  # no TensorBoard log in the folder
+    ("results/tb_curves.py", ["{tmp}", "--out", "{tmp}/toy.png"]),  # an earlier figure
+    ("results/tb_curves.py", ["{tmp}"]),  # no --out
 ]
 
 
@@ -2398,6 +2401,18 @@ def test_output_into_a_closed_pipe_ends_without_a_traceback(program, argv):
     finally:
         _os.close(write)
     assert "Traceback" not in p.stderr and "BrokenPipeError" not in p.stderr, p.stderr[-2000:]
+
+
+def test_tb_curves_plots_a_runs_log_and_keeps_an_existing_figure(tmp_path):
+    run = tmp_path / "run"
+    assert _run(*TINY, "--total-timesteps", "384", "--run-dir", str(run)).returncode == 0
+    out, script = tmp_path / "curves.png", str(_DROOT / "results" / "tb_curves.py")
+    argv = [_sys.executable, script, str(run), "--labels", "tiny", "--out", str(out)]
+    first = _sp.run(argv, capture_output=True, text=True, env={**_os.environ, "MPLBACKEND": "Agg"})
+    assert first.returncode == 0 and out.read_bytes()[:4] == b"\x89PNG", first.stderr
+    before = out.read_bytes()
+    second = _sp.run(argv, capture_output=True, text=True)
+    assert second.returncode == 1 and second.stderr.startswith("error: ") and out.read_bytes() == before
 
 
 def test_distribution_script_builds_the_task_with_the_runs_env_kwargs(tmp_path, monkeypatch):

@@ -1,0 +1,74 @@
+"""Training curves of a few runs from their TensorBoard logs, against env steps and against wall-clock minutes.
+
+    python results/tb_curves.py runs/go2c_eq_flow runs/go2c_eq_mse --labels FlowCritic PPO \
+        --out results/go2_flow_vs_ppo.png
+
+One column per tag (--tags), two rows: against env steps, then against minutes since the run's first logged
+point (TensorBoard's wall time of each point; a resumed run's pause shows as a jump). Needs tensorboard and
+matplotlib (requirements.txt).
+"""
+import argparse
+import glob
+import os
+import sys
+
+TAGS = ("eval/episodic_return", "rewards/tracking_lin_vel", "rewards/tracking_ang_vel", "env/clutter_level")
+
+
+def scalars(run, tags):
+    """{tag: (steps, minutes, values)} from every event file in the run folder, in step order."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    points = {t: {} for t in tags}
+    for path in sorted(glob.glob(os.path.join(run, "events.out.tfevents.*"))):
+        acc = EventAccumulator(path, size_guidance={"scalars": 0})
+        acc.Reload()
+        for t in tags:
+            if t in acc.Tags()["scalars"]:
+                points[t].update({e.step: (e.wall_time, e.value) for e in acc.Scalars(t)})
+    t0 = min((w for p in points.values() for w, _ in p.values()), default=0.0)
+    return {t: ([s for s in sorted(p)], [(p[s][0] - t0) / 60 for s in sorted(p)], [p[s][1] for s in sorted(p)])
+            for t, p in points.items() if p}
+
+
+class OneLineParser(argparse.ArgumentParser):
+    def error(self, message):  # as envs.OneLineParser (not imported: this script needs neither torch nor mujoco)
+        sys.exit(f"error: {message}")
+
+
+def main():
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", help="run folders (each holding events.out.tfevents.*)")
+    p.add_argument("--labels", nargs="+", help="one per run (default: the folder names)")
+    p.add_argument("--tags", nargs="+", default=list(TAGS))
+    p.add_argument("--out", required=True, help="the figure (.png); an existing file is not overwritten")
+    args = p.parse_args()
+    labels = args.labels or [os.path.basename(os.path.normpath(r)) for r in args.runs]
+    missing = [r for r in args.runs if not glob.glob(os.path.join(r, "events.out.tfevents.*"))]
+    if os.path.exists(args.out):
+        sys.exit(f"error: {args.out} exists; name another --out")
+    if missing:
+        sys.exit(f"error: no TensorBoard log in {missing[0]}")
+    if len(labels) != len(args.runs):
+        sys.exit(f"error: {len(labels)} labels for {len(args.runs)} runs")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    data = [scalars(r, args.tags) for r in args.runs]
+    fig, axes = plt.subplots(2, len(args.tags), figsize=(4 * len(args.tags), 6), squeeze=False)
+    for j, tag in enumerate(args.tags):
+        for label, d in zip(labels, data):
+            if tag in d:
+                steps, minutes, values = d[tag]
+                axes[0][j].plot([s / 1e6 for s in steps], values, label=label)
+                axes[1][j].plot(minutes, values, label=label)
+        axes[0][j].set_title(tag, fontsize=9)
+        axes[0][j].set_xlabel("env steps (M)")
+        axes[1][j].set_xlabel("wall-clock minutes")
+    axes[0][0].legend()
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=90)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
