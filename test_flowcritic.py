@@ -2335,6 +2335,7 @@ BAD_CLI = [
     ("results/tb_curves.py", ["{tmp}", "--out", "{tmp}/curves.png"]),  # no TensorBoard log in the folder
     ("results/tb_curves.py", ["{tmp}", "--out", "{tmp}/toy.png"]),  # an earlier figure
     ("results/tb_curves.py", ["{tmp}"]),  # no --out
+    ("results/tb_curves.py", ["{tmp}", "--out", "{tmp}/no/such/folder.png"]),
 ]
 
 
@@ -2408,11 +2409,13 @@ def test_tb_curves_plots_a_runs_log_and_keeps_an_existing_figure(tmp_path):
     assert _run(*TINY, "--total-timesteps", "384", "--run-dir", str(run)).returncode == 0
     out, script = tmp_path / "curves.png", str(_DROOT / "results" / "tb_curves.py")
     argv = [_sys.executable, script, str(run), "--labels", "tiny", "--out", str(out)]
-    first = _sp.run(argv, capture_output=True, text=True, env={**_os.environ, "MPLBACKEND": "Agg"})
+    first = _sp.run(argv, capture_output=True, text=True)
     assert first.returncode == 0 and out.read_bytes()[:4] == b"\x89PNG", first.stderr
     before = out.read_bytes()
     second = _sp.run(argv, capture_output=True, text=True)
     assert second.returncode == 1 and second.stderr.startswith("error: ") and out.read_bytes() == before
+    typo = _sp.run([*argv[:-1], str(tmp_path / "other.png"), "--tags", "charts/SPSS"], capture_output=True, text=True)
+    assert typo.returncode == 1 and typo.stderr.startswith("error: ") and not (tmp_path / "other.png").exists()
 
 
 def test_distribution_script_builds_the_task_with_the_runs_env_kwargs(tmp_path, monkeypatch):

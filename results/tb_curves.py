@@ -3,7 +3,8 @@
     python results/tb_curves.py runs/go2c_eq_flow runs/go2c_eq_mse --labels FlowCritic PPO \
         --out results/go2_flow_vs_ppo.png
 
-One column per tag (--tags), two rows: against env steps, then against minutes since the run's first logged
+One column per tag (--tags; by default the evaluation return and the Go2 tasks' tracking terms and clutter level,
+those of them that the runs log), two rows: against env steps, then against minutes since the run's first logged
 point (TensorBoard's wall time of each point; a resumed run's pause shows as a jump). Needs tensorboard and
 matplotlib (requirements.txt).
 """
@@ -11,6 +12,8 @@ import argparse
 import glob
 import os
 import sys
+
+from grid import OneLineParser  # one-line errors without importing torch or mujoco
 
 TAGS = ("eval/episodic_return", "rewards/tracking_lin_vel", "rewards/tracking_ang_vel", "env/clutter_level")
 
@@ -26,26 +29,24 @@ def scalars(run, tags):
             if t in acc.Tags()["scalars"]:
                 points[t].update({e.step: (e.wall_time, e.value) for e in acc.Scalars(t)})
     t0 = min((w for p in points.values() for w, _ in p.values()), default=0.0)
-    return {t: ([s for s in sorted(p)], [(p[s][0] - t0) / 60 for s in sorted(p)], [p[s][1] for s in sorted(p)])
+    return {t: (sorted(p), [(p[s][0] - t0) / 60 for s in sorted(p)], [p[s][1] for s in sorted(p)])
             for t, p in points.items() if p}
-
-
-class OneLineParser(argparse.ArgumentParser):
-    def error(self, message):  # as envs.OneLineParser (not imported: this script needs neither torch nor mujoco)
-        sys.exit(f"error: {message}")
 
 
 def main():
     p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", help="run folders (each holding events.out.tfevents.*)")
     p.add_argument("--labels", nargs="+", help="one per run (default: the folder names)")
-    p.add_argument("--tags", nargs="+", default=list(TAGS))
+    p.add_argument("--tags", nargs="+", help=f"TensorBoard scalars to draw (default: those of {', '.join(TAGS)} "
+                                            "that the runs log)")
     p.add_argument("--out", required=True, help="the figure (.png); an existing file is not overwritten")
     args = p.parse_args()
     labels = args.labels or [os.path.basename(os.path.normpath(r)) for r in args.runs]
     missing = [r for r in args.runs if not glob.glob(os.path.join(r, "events.out.tfevents.*"))]
     if os.path.exists(args.out):
         sys.exit(f"error: {args.out} exists; name another --out")
+    if not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
+        sys.exit(f"error: no folder for {args.out}")
     if missing:
         sys.exit(f"error: no TensorBoard log in {missing[0]}")
     if len(labels) != len(args.runs):
@@ -53,7 +54,13 @@ def main():
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    data = [scalars(r, args.tags) for r in args.runs]
+    data = [scalars(r, args.tags or TAGS) for r in args.runs]
+    absent = [t for t in args.tags or () if not any(t in d for d in data)]
+    if absent:
+        sys.exit(f"error: no run logs the tag {absent[0]!r}")
+    args.tags = [t for t in args.tags or TAGS if any(t in d for d in data)]
+    if not args.tags:
+        sys.exit(f"error: the runs log none of {', '.join(TAGS)}; name some with --tags")
     fig, axes = plt.subplots(2, len(args.tags), figsize=(4 * len(args.tags), 6), squeeze=False)
     for j, tag in enumerate(args.tags):
         for label, d in zip(labels, data):
