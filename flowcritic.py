@@ -1,17 +1,19 @@
 """FlowCritic: PPO whose critic is a flow-matching model of the return distribution.
 
 Zhong et al., "FlowCritic: Bridging Value Estimation with Flow Matching in Reinforcement Learning".
-One file, read top to bottom against the paper's Algorithm 1: the equations are small functions
-(velocity field, Euler sampling, distributional TD target, clipped flow-matching loss, truncated
-estimator, CoV weights, weighted PPO loss), then the baseline critics, then one training loop.
+One file, read top to bottom against the paper's Algorithm 1: Args, the networks, the equations as small
+functions (velocity field, Euler sampling, distributional TD target, clipped flow-matching loss, truncated
+estimator, CoV weights, weighted PPO loss), the critics (FlowCritic and the baselines PPO, AVC, CVE, QD),
+then train(), one flat loop in Algorithm 1's order. Run management (folder, checkpoints, resume, signals,
+evaluation, logging) is the Runner in the marked section at the bottom, the command line last.
 
     python flowcritic.py --env HalfCheetah             # FlowCritic, cpu preset: 1M steps, ~11 min on 2 cores
     python flowcritic.py --env Ant --preset paper      # the paper's Table I (30M steps: hours on a CPU)
     python flowcritic.py --env Hopper --critic mse     # PPO baseline (also avc, cve, qd)
     python flowcritic.py --resume runs/RUN/checkpoint.pt   # continue a stopped run in its folder
-    python flowcritic.py --bench --env HalfCheetah     # iteration time flow vs mse, sampling GFLOP/s
 
-Not included: the paper's Isaac Gym tasks (the MuJoCo tasks live in envs.py) and multi-GPU training.
+Not included: the paper's Isaac Gym tasks (the MuJoCo tasks live in envs.py) and multi-GPU training; the
+benchmark is results/bench.py.
 """
 import copy
 import json
@@ -37,12 +39,11 @@ import envs
 
 @dataclass
 class Args:
+    # ---- the experiment and the algorithm (Algorithm 1, Table I)
     env: str = "Ant"
     """task name from envs.py (e.g. Ant, Humanoid, Go2) or any Gymnasium id"""
     critic: str = "flow"
     """value model: flow (FlowCritic), mse (PPO), avc (mean of 5), cve (min of 5), qd (51 quantiles)"""
-    exp_name: str = "flowcritic"
-    """name of this experiment, part of the run name"""
     preset: Literal["cpu", "paper"] = "cpu"
     """cpu: sized for a 2-core CPU, 1M steps (see PRESETS); paper: Table I as published. Explicit flags override it"""
     seed: int = 1
@@ -71,21 +72,14 @@ class Args:
     """normalise advantages per minibatch"""
     ent_coef: float = 0.0
     """entropy bonus coefficient (not in Table I; CleanRL's continuous default)"""
-    mirror_coef: float = 0.0
-    """weight of a left-right mirror loss on the actor mean, mean (mu(M s) - M mu(s))^2 with the target M mu(s)
-    held fixed (Yu et al. 2018; rsl_rl's symmetry mirror_loss_coeff), for tasks with a mirror (the Go2 tasks);
-    not in the paper: 0, off"""
-    mirror_augment: bool = False
-    """rsl_rl's symmetry data augmentation: every minibatch's samples also enter the PPO loss mirrored (M s, M a,
-    the same advantage, weight and old log-probability); the critic trains on the collected states only (rsl_rl
-    fits its value at the mirrored states too; here the flow loss of Eq. 18-19 stays as Algorithm 1 has it). Not in
-    the paper; for tasks with a mirror"""
     max_grad_norm: float = 1.0
     """gradient-norm clip, applied to actor and critic separately"""
     actor_hidden: tuple[int, ...] = (256, 256)
     """actor MLP widths (Tanh)"""
     critic_hidden: tuple[int, ...] = (512, 512, 512, 512)
     """critic MLP widths (ReLU); for flow this is the velocity field f(o, t, s)"""
+    init_std: float = 1.0
+    """initial exploration std of the actor (rsl_rl's init_noise_std), also with --init-from"""
     n_samples: int = 10
     """n: return samples per state for the value estimate and CoV (Eq. 21, 25)"""
     trunc_m: int = 1
@@ -110,6 +104,20 @@ class Args:
     """divide rewards by a running std of the discounted return (no mean shift, see RewardScaler)"""
     bf16: Literal["auto", "on", "off"] = "auto"
     """bf16 for the return-sampling pass; auto: on where a quick check at start-up finds it faster than fp32"""
+    env_kwargs: str = "{}"
+    """JSON dict of extra keyword arguments for envs.make (e.g. '{"randomize": false}')"""
+    mirror_coef: float = 0.0
+    """weight of a left-right mirror loss on the actor mean, mean (mu(M s) - M mu(s))^2 with the target M mu(s)
+    held fixed (Yu et al. 2018; rsl_rl's symmetry mirror_loss_coeff), for tasks with a mirror (the Go2 tasks);
+    not in the paper: 0, off"""
+    mirror_augment: bool = False
+    """rsl_rl's symmetry data augmentation: every minibatch's samples also enter the PPO loss mirrored (M s, M a,
+    the same advantage, weight and old log-probability); the critic trains on the collected states only (rsl_rl
+    fits its value at the mirrored states too; here the flow loss of Eq. 18-19 stays as Algorithm 1 has it). Not in
+    the paper; for tasks with a mirror"""
+    # ---- running it: where, how often, from what (a resumed run may change these, see RUNTIME_FIELDS)
+    exp_name: str = "flowcritic"
+    """name of this experiment, part of the run name"""
     cuda: bool = False
     """use CUDA when available"""
     threads: int = 0
@@ -127,8 +135,6 @@ class Args:
     """start a new run from a trained actor: a checkpoint.pt (its actor, critic, normalisers, reward scale) or an exported
     policy.pt (actor mean and observation normaliser); optimisers and step count start fresh. Where this run's
     policy observation holds more history frames than the source's, the new frames' weights start at zero"""
-    init_std: float = 1.0
-    """initial exploration std of the actor (rsl_rl's init_noise_std), also with --init-from"""
     critic_warmup: int = 0
     """iterations at the start of a run in which only the critic learns (the actor stays as it is): a fresh critic
     under a trained policy (--init-from a policy.pt, or a critic of another shape) first learns that policy's values"""
@@ -140,10 +146,6 @@ class Args:
     """log to Weights & Biases (needs `pip install wandb`)"""
     wandb_project: str = "flowcritic"
     """wandb project name"""
-    bench: bool = False
-    """run the benchmark (iteration time flow vs mse, sampling GFLOP/s vs matmul peak) and exit"""
-    env_kwargs: str = "{}"
-    """JSON dict of extra keyword arguments for envs.make (e.g. '{"randomize": false}')"""
 
 
 CRITICS = ("flow", "mse", "avc", "cve", "qd")
@@ -162,7 +164,7 @@ PRESETS = {
 }
 # What a resumed run may change: where and how it runs, not what it computes.
 RUNTIME_FIELDS = {"total_timesteps", "threads", "cuda", "checkpoint_every", "keep_every", "eval_every", "eval_episodes",
-                  "resume", "run_dir", "track", "wandb_project", "bench", "exp_name"}
+                  "resume", "run_dir", "track", "wandb_project", "exp_name"}
 
 
 # ----------------------------------------------------------------------------- networks
@@ -469,6 +471,25 @@ def make_critic(obs_dim, args):
     return EnsembleCritic(obs_dim, args, k, "min" if args.critic == "cve" else "mean")
 
 
+def bf16_is_faster(hidden, obs_dim, states=1024, n=10):
+    """A quick measured check (~0.2 s) of the return sampling in bf16 vs fp32 on this machine's CPU.
+
+    bf16 pays on CPUs with AMX or avx512_bf16 at wide fields and is slower elsewhere; CPUs also round
+    bf16 differently, so the choice is made (and reported) per machine rather than fixed."""
+    field = VelocityField(obs_dim, hidden)
+    obs, eps = torch.randn(states, obs_dim), torch.randn(states, n)
+    times = {}
+    with torch.inference_mode():
+        for dtype in (torch.float32, torch.bfloat16):
+            f = copy.deepcopy(field).to(dtype)
+            sample_returns(f, obs[:256], eps[:256])
+            t0 = time.perf_counter()
+            for _ in range(3):
+                sample_returns(f, obs, eps)
+            times[dtype] = time.perf_counter() - t0
+    return times[torch.bfloat16] < 0.9 * times[torch.float32], times[torch.float32] / times[torch.bfloat16]
+
+
 class RewardScaler:
     """Divide rewards by the running std of the discounted return (as Gymnasium's NormalizeReward).
 
@@ -495,7 +516,187 @@ class RewardScaler:
         return reward / torch.sqrt(self.stats.var[0] + 1e-8)
 
 
-# ----------------------------------------------------------------------------- export and checkpoints
+# ----------------------------------------------------------------------------- training (Algorithm 1)
+
+def mirror_terms(actor, norm, raw_obs, act, old_logp, logratio, adv, weights, dist, mirror, args):
+    """rsl_rl's two symmetry tools, not in the paper, for tasks with a left-right mirror M (the Go2 tasks).
+
+    --mirror-augment: the minibatch enters the PPO loss a second time mirrored (M s, M a, the same advantage,
+    weight and old log-probability). --mirror-coef c: c mean (mu(M s) - M mu(s))^2 with the target M mu(s) held
+    fixed (Yu et al. 2018). Returns the policy loss and the mirror loss (None without --mirror-coef)."""
+    obs_index, obs_sign, act_index, act_sign = mirror
+    m_dist = actor.dist(norm(raw_obs[:, obs_index] * obs_sign))
+    if args.mirror_augment:
+        m_logratio = m_dist.log_prob(act[:, act_index] * act_sign).sum(-1) - old_logp
+        pg_loss = weighted_ppo_loss(torch.cat([logratio, m_logratio]), adv.repeat(2), weights.repeat(2), args.clip_coef)
+    else:
+        pg_loss = weighted_ppo_loss(logratio, adv, weights, args.clip_coef)
+    if not args.mirror_coef:
+        return pg_loss, None
+    mirror_loss = (m_dist.mean - dist.mean.detach()[:, act_index] * act_sign).pow(2).mean()
+    return pg_loss + args.mirror_coef * mirror_loss, mirror_loss
+
+
+def train(args, quiet=False):
+    """Algorithm 1. Run management (folder, checkpoints, resume and --init-from, signals, evaluation, logging)
+    is the Runner at the bottom of the file; the loop calls it at the start and the end of each iteration."""
+    run = Runner(args, quiet)
+    if run.finished:
+        return run.summary
+    device, N, T = run.device, args.num_envs, args.num_steps
+    batch_size, num_iterations = N * T, run.num_iterations
+    minibatch_size = batch_size // args.num_minibatches
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+
+    env_kwargs = json.loads(args.env_kwargs)
+    env = envs.make(args.env, N, seed=args.seed, device=str(device), **env_kwargs)
+    eval_env = envs.make(args.env, args.eval_episodes, seed=args.seed + 10_000, device=str(device), **env_kwargs) \
+        if args.eval_every else None
+    obs_dim, cobs_dim, act_dim = env.obs_dim, env.critic_obs_dim, env.act_dim
+    act_low, act_high = env.action_low.to(device), env.action_high.to(device)
+    mirror = [torch.as_tensor(m, device=device, dtype=torch.long if i % 2 == 0 else torch.float32)
+              for i, m in enumerate(env.mirror_maps())] if args.mirror_coef or args.mirror_augment else None
+    bf16, bf16_speedup = args.bf16 == "on", None
+    if args.critic == "flow" and args.bf16 == "auto":
+        bf16, bf16_speedup = (True, None) if device.type == "cuda" else bf16_is_faster(args.critic_hidden, cobs_dim)
+
+    actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_std).to(device)
+    critic = make_critic(cobs_dim, args).to(device)
+    critic.bf16 = bf16
+    # Asymmetric actor-critic (rsl_rl): the critic may see privileged state; each has its own normaliser.
+    obs_norm, cobs_norm = Normalizer(obs_dim).to(device), Normalizer(cobs_dim).to(device)
+    norm = obs_norm if args.norm_obs else (lambda x: x)
+    cnorm = cobs_norm if args.norm_obs else (lambda x: x)
+    scaler = RewardScaler(N, args.gamma, device)
+    # fused Adam: one kernel for all parameters, ~20 % of the update time at the cpu preset's small networks
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+    global_step, iteration = run.start(env, eval_env, actor=actor, critic=critic, obs_norm=obs_norm,
+                                       cobs_norm=cobs_norm, actor_opt=actor_opt, critic_opt=critic_opt, scaler=scaler,
+                                       bf16=(bf16, bf16_speedup))
+
+    obs_buf = torch.zeros(T, N, obs_dim, device=device)
+    cobs_buf = torch.zeros(T, N, cobs_dim, device=device)
+    act_buf = torch.zeros(T, N, act_dim, device=device)
+    logp_buf = torch.zeros(T, N, device=device)
+    rew_buf = torch.zeros(T, N, device=device)
+    term_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
+    done_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
+    next_obs, next_cobs = env.reset(), env.critic_obs()
+    with run:  # signals end the iteration and write a checkpoint; the envs and the log close on the way out
+        while iteration < num_iterations and not run.stop:
+            iteration += 1
+            run.begin_iteration()
+            if args.anneal_lr:
+                for opt in (actor_opt, critic_opt):
+                    opt.param_groups[0]["lr"] = args.learning_rate * (1 - (iteration - 1) / (args.total_timesteps // batch_size))
+            # -- 1. collect N_e x T transitions with the current policy (Algorithm 1, line 3)
+            final_cobs, trunc_idx = [], []
+            with torch.inference_mode():
+                for step in range(T):
+                    obs_buf[step], cobs_buf[step] = next_obs, next_cobs
+                    dist = actor.dist(norm(next_obs))
+                    action = dist.sample()
+                    if not torch.isfinite(action).all():
+                        raise Diverged(f"iteration {iteration}: non-finite actions (policy mean or std)")
+                    act_buf[step], logp_buf[step] = action, dist.log_prob(action).sum(-1)
+                    next_obs, reward, terminated, truncated, info = env.step(torch.clamp(action, act_low, act_high))
+                    next_cobs = env.critic_obs()
+                    done = terminated | truncated
+                    rew_buf[step] = scaler(reward, done) if args.scale_rewards else reward
+                    term_buf[step], done_buf[step] = terminated, done
+                    tr = torch.nonzero(truncated & ~terminated).squeeze(-1)
+                    if tr.numel():  # time limits bootstrap from the true final state (split_bootstrap)
+                        trunc_idx.append(step * N + tr)
+                        final_cobs.append(info["final_critic_obs"][tr])
+                    run.record_step(info)
+                    global_step += N
+            run.collected()
+
+            # -- 2. value samples of every state of the iteration in one batched pass (lines 5-8):
+            # s_0..s_{T-1}, the bootstrap state s_T, and the true final states of truncated episodes.
+            trunc_idx = torch.cat(trunc_idx) if trunc_idx else torch.zeros(0, dtype=torch.long, device=device)
+            states = torch.cat([cobs_buf.reshape(-1, cobs_dim), next_cobs] + final_cobs)
+            value, boot, kappa = critic.evaluate(cnorm(states))
+            values, next_values = split_bootstrap(value, T, N, trunc_idx)
+            boots, next_boots = split_bootstrap(boot, T, N, trunc_idx)
+
+            # -- 3. advantages on V_trunc (Eq. 23-24) and the distributional return target z_hat (Eq. 15)
+            advantages = gae(rew_buf, values, next_values, term_buf, done_buf, args.gamma, args.gae_lambda)
+            targets = gae(rew_buf, boots, next_boots, term_buf, done_buf, args.gamma, args.gae_lambda) + boots
+            returns = advantages + values
+            # -- 4. CoV weights over the whole batch (Eq. 25-26); baselines and alpha = 0 use w = 1
+            if kappa is not None and args.cov_alpha > 0:
+                weights = cov_weights(kappa[:batch_size], args.cov_alpha)  # s_0..s_{T-1} only, in buffer order
+            else:
+                weights = torch.ones(batch_size, device=device)
+
+            # -- 5. K epochs of minibatch updates of the critic and the weighted PPO objective (lines 9-14)
+            b_raw_obs = obs_buf.reshape(-1, obs_dim)
+            b_obs, b_cobs = norm(b_raw_obs), cnorm(cobs_buf.reshape(-1, cobs_dim))
+            b_act, b_logp = act_buf.reshape(-1, act_dim), logp_buf.reshape(-1)
+            b_adv, b_tgt = advantages.reshape(-1), targets.reshape(batch_size, -1)
+            critic.begin_update()
+            clipfracs, vclipfracs, mirror_loss = [], [], None
+            for epoch in range(args.update_epochs):
+                perm = torch.randperm(batch_size, device=device)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = perm[start : start + minibatch_size]
+                    v_loss = critic.loss(b_cobs[mb], b_tgt[mb])
+                    if args.critic == "flow":
+                        vclipfracs.append(critic.vclip_frac)
+
+                    dist = actor.dist(b_obs[mb])
+                    newlogp = dist.log_prob(b_act[mb]).sum(-1)
+                    logratio = newlogp - b_logp[mb]
+                    mb_adv = b_adv[mb]
+                    if args.norm_adv:
+                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                    pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
+                    if mirror is not None:
+                        pg_loss, mirror_loss = mirror_terms(actor, norm, b_raw_obs[mb], b_act[mb], b_logp[mb], logratio,
+                                                            mb_adv, weights[mb], dist, mirror, args)
+                    entropy = dist.entropy().sum(-1).mean()
+                    # Critic and actor share no parameters: one backward pass gives each its own gradient.
+                    critic_opt.zero_grad(set_to_none=True)
+                    actor_opt.zero_grad(set_to_none=True)
+                    (v_loss + pg_loss - args.ent_coef * entropy).backward()
+                    nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
+                    nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+                    critic_opt.step()
+                    if iteration > args.critic_warmup:  # --critic-warmup: a fresh critic first learns the policy
+                        actor_opt.step()
+                    with torch.no_grad():
+                        approx_kl = ((logratio.exp() - 1) - logratio).mean()
+                        clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean())
+            check_finite(iteration, v_loss, pg_loss, actor, critic)
+            # The normalisers move only between iterations: rollout, values and update see the same stats.
+            if args.norm_obs:
+                obs_norm.update(obs_buf)
+                cobs_norm.update(cobs_buf)
+
+            # -- 6. evaluation, logging, checkpoints
+            var_y = returns.var()
+            run.end_iteration(global_step, iteration, {
+                "charts/value_mean": values.mean().item(), "charts/weight_min": weights.min().item(),
+                "charts/weight_max": weights.max().item(),
+                "charts/cov_mean": kappa[:batch_size].mean().item() if kappa is not None else float("nan"),
+                "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
+                "losses/entropy": entropy.item(), "losses/approx_kl": approx_kl.item(),
+                "losses/clipfrac": torch.stack(clipfracs).mean().item(),
+                "losses/explained_variance": (1 - (returns - values).var() / var_y).item() if var_y > 0 else float("nan"),
+                **({"losses/mirror_loss": mirror_loss.item()} if mirror_loss is not None else {}),
+                **({"losses/flow_loss": v_loss.item(), "losses/vclip_frac": torch.stack(vclipfracs).mean().item()}
+                   if args.critic == "flow" else {}),
+            })
+    return run.finish()
+
+
+# ============================================================================= run management
+# Below: running the experiment rather than the algorithm (rsl_rl's runner split): the exported policy and
+# checkpoints, --init-from, the Runner that train() calls, validation and the command line.
+
 
 class ExportedPolicy(nn.Module):
     """Deterministic deployment policy: observation normaliser + actor mean, in one TorchScript file."""
@@ -624,6 +825,269 @@ def check_writable(folder, flag):
         raise ValueError(f"{flag}: cannot write to {folder} ({probe} is not a writable folder)")
 
 
+class Diverged(RuntimeError):
+    pass
+
+
+def check_finite(iteration, v_loss, pg_loss, actor, critic):
+    for name, x in (("value loss", v_loss), ("policy loss", pg_loss), ("actor parameters", actor.parameters()),
+                    ("critic parameters", critic.parameters())):
+        if not all(torch.isfinite(p).all() for p in ([x] if torch.is_tensor(x) else x)):
+            raise Diverged(f"iteration {iteration}: non-finite {name}")
+
+
+def evaluate_policy(env, actor, obs_norm, act_low, act_high):
+    """Mean return of the deterministic policy (actor mean, frozen normaliser): one episode per env.
+
+    The paper's evaluation protocol. Its own env instance (own seeds, own generators) and no random
+    draws from torch, so training is unchanged by it."""
+    obs = env.reset()
+    ret = torch.zeros(env.num_envs, dtype=torch.float64)
+    done = torch.zeros(env.num_envs, dtype=torch.bool)
+    with torch.inference_mode():
+        while not done.all():
+            action = actor.mean(obs_norm(obs) if obs_norm is not None else obs)
+            obs, reward, terminated, truncated, _ = env.step(torch.clamp(action, act_low, act_high))
+            ret += torch.where(done, 0.0, reward.double().cpu())
+            done |= (terminated | truncated).cpu()
+    return ret.mean().item()
+
+
+def mean_last_tenth(points, global_step):
+    """The paper's metric: the mean over the points (step, value) in the last 10 % of training."""
+    last = [v for s, v in points if s >= 0.9 * global_step]
+    return float(np.mean(last)) if last else None
+
+
+def cpu_name():
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+        import platform
+
+        return platform.processor() or platform.machine()
+
+
+class Runner:
+    """The run around train()'s loop (rsl_rl's runner): validation, the run folder and TensorBoard, checkpoints
+    with resume and --init-from as one code path, Ctrl-C / SIGTERM, divergence, the evaluation schedule, the
+    progress line and the summary. train() calls start() once, begin_iteration() / collected() / end_iteration()
+    in each iteration, and finish(); `with runner:` closes the log and the envs however the loop ends."""
+
+    def __init__(self, args, quiet=False):
+        check_args(args)
+        self.args, self.quiet = args, quiet
+        if args.threads:
+            torch.set_num_threads(args.threads)
+            envs.MujocoVecEnv.num_threads = args.threads  # MuJoCo's batch threads too
+        self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+        self.ckpt = load_checkpoint(args.resume) if args.resume is not None else None
+        self.run_dir, _ = run_folder(args)
+        self.ckpt_path = os.path.join(self.run_dir, "checkpoint.pt")
+        self.batch_size = args.num_envs * args.num_steps
+        self.num_iterations = args.total_timesteps // self.batch_size
+        self.finished = self.ckpt is not None and self.ckpt["iteration"] >= self.num_iterations
+        if self.finished:  # nothing runs, so nothing is rewritten
+            path = os.path.join(self.run_dir, "summary.json")
+            if not quiet:
+                print(f"nothing to do: the run is at step {self.ckpt['global_step']} and --total-timesteps is "
+                      f"{args.total_timesteps}")
+            self.summary = json.load(open(path)) if os.path.isfile(path) else {"global_step": self.ckpt["global_step"]}
+        self.stop, self.handlers = [], {}
+        self.history, self.eval_history, self.wall_before = [], [], 0.0
+
+    def start(self, env, eval_env, bf16, **state):
+        """Load what the run starts from (--resume: everything; --init-from: the actor, and the critic where it
+        fits), open the log, print the header. state: the modules, optimisers and reward scaler by name."""
+        a, ckpt = self.args, self.ckpt
+        self.env, self.eval_env, self.state, self.bf16 = env, eval_env, state, bf16[0]
+        self.act_low, self.act_high = env.action_low.to(self.device), env.action_high.to(self.device)
+        actor, critic, obs_norm = state["actor"], state["critic"], state["obs_norm"]
+        script_policy(actor, obs_norm)  # compiled now, while flowcritic.py on disk is the file this run executes
+        self.global_step, self.iteration, note = 0, 0, ""
+        if a.init_from is not None and ckpt is None:
+            src = load_init(a.init_from)
+            init_actor(src, actor, obs_norm)
+            shapes = lambda sd: {k: v.shape for k, v in sd.items()}
+            same = src["critic"] is not None and src["critic_kind"] == a.critic and \
+                shapes(src["critic"]) == shapes(critic.state_dict())
+            if same:  # with the reward scale its values are in (a fresh scale is biased low for ~1/(1-gamma) steps)
+                critic.load_state_dict(src["critic"])
+                state["cobs_norm"].load_state_dict(src["cobs_norm"])
+                state["scaler"].stats.load_state_dict(src["reward_stats"])
+            note = f"\ninitialised from {a.init_from}: actor and observation normaliser" + (
+                ", critic, reward scale" if same else "; the critic starts fresh (the source has none of this kind and shape)")
+        if a.critic_warmup:
+            note += f"\ncritic warm-up: the actor stays fixed for the first {a.critic_warmup} iterations"
+        if ckpt is not None:
+            for name in ("actor", "critic", "obs_norm", "cobs_norm", "actor_opt", "critic_opt"):
+                state[name].load_state_dict(ckpt[name])
+            state["scaler"].load_state_dict(ckpt["reward_scaler"])
+            torch.set_rng_state(ckpt["torch_rng"])
+            self.global_step, self.iteration, self.wall_before = ckpt["global_step"], ckpt["iteration"], ckpt["wall_s"]
+            self.history = [tuple(h) for h in ckpt["history"]]
+            self.eval_history = [tuple(h) for h in ckpt["eval_history"]]
+            env.load_curriculum_state(ckpt.get("env_curriculum", {}))  # e.g. Go2Stairs' terrain levels
+
+        os.makedirs(self.run_dir, exist_ok=True)
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(self.run_dir)
+        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(a).items()))
+        if a.track:
+            import wandb
+
+            wandb.init(project=a.wandb_project, config=vars(a), name=os.path.basename(os.path.normpath(self.run_dir)),
+                       sync_tensorboard=True)
+        if not self.quiet:
+            sampling = "" if a.critic != "flow" else f", sampling in {'bf16' if bf16[0] else 'fp32'}" + (
+                f" (bf16 {bf16[1]:.2f}x fp32 here)" if bf16[1] else "")
+            print(f"{a.env}, critic {a.critic}, preset {a.preset}, seed {a.seed}, {self.device}{sampling}: "
+                  f"{self.num_iterations - self.iteration} iterations of {a.num_envs}x{a.num_steps} to step "
+                  f"{self.num_iterations * self.batch_size}\nrun folder: {self.run_dir}   stop with Ctrl-C, resume with: "
+                  f"python flowcritic.py --resume {self.ckpt_path}" + note, flush=True)
+        return self.global_step, self.iteration
+
+    def __enter__(self):
+        def on_signal(signum, frame):  # Ctrl-C / SIGTERM (a scheduler's stop): end the iteration, checkpoint, exit
+            self.stop.append(signum)
+
+        if threading.current_thread() is threading.main_thread():
+            self.handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        self.start_time, self.start_step = time.time(), self.global_step
+        if self.eval_env is not None and self.global_step == 0:
+            self.evaluate()
+        return self
+
+    def __exit__(self, kind, error, tb):
+        for s, h in self.handlers.items():
+            signal.signal(s, h)
+        kept = f"the last good checkpoint is kept: {self.ckpt_path}" if os.path.isfile(self.ckpt_path) \
+            else "no checkpoint was written"
+        self.writer.close()
+        self.env.close()
+        if self.eval_env is not None:
+            self.eval_env.close()
+        if kind is Diverged:
+            raise Diverged(f"diverged at {error}; {kept}") from None
+
+    def begin_iteration(self):
+        self.t_collect = time.time()
+        self.ep_returns, self.ep_lengths, self.unstable, self.reward_terms, self.metrics = [], [], 0, {}, {}
+
+    def record_step(self, info):
+        """Per-step env info: finished episodes, unstable resets, batch means of reward terms and task metrics."""
+        self.unstable += info.get("unstable", 0)
+        if len(info["episode_return"]):
+            self.ep_returns += info["episode_return"].tolist()
+            self.ep_lengths += info["episode_length"].tolist()
+        T = self.args.num_steps
+        for k, v in info.get("reward_terms", {}).items():
+            self.reward_terms[k] = self.reward_terms.get(k, 0.0) + v / T
+        for k, v in info.get("metrics", {}).items():
+            self.metrics[k] = self.metrics.get(k, 0.0) + v / T
+
+    def collected(self):
+        self.t_learn = time.time()
+
+    def evaluate(self):
+        t0 = time.time()
+        self.eval_env.load_curriculum_state(self.env.curriculum_state())  # levels where the sizes match
+        ret = evaluate_policy(self.eval_env, self.state["actor"], self.state["obs_norm"] if self.args.norm_obs else None,
+                              self.act_low, self.act_high)
+        self.eval_history.append((self.global_step, ret))
+        self.writer.add_scalar("eval/episodic_return", ret, self.global_step)
+        return ret, time.time() - t0
+
+    def end_iteration(self, global_step, iteration, scalars):
+        """Evaluate when due (every --eval-every steps and at the end), log, print, checkpoint when due."""
+        a, self.global_step, self.iteration = self.args, global_step, iteration
+        eval_ret, t_eval = None, 0.0
+        if self.eval_env is not None and (global_step // a.eval_every > (global_step - self.batch_size) // a.eval_every
+                                          or iteration == self.num_iterations):
+            eval_ret, t_eval = self.evaluate()
+        now = time.time()
+        sps = int((global_step - self.start_step) / (now - self.start_time))
+        mean_ret = float(np.mean(self.ep_returns)) if self.ep_returns else float("nan")
+        if self.ep_returns:
+            self.history.append((global_step, mean_ret, len(self.ep_returns)))
+        collect, learn = self.t_learn - self.t_collect, now - self.t_learn - t_eval
+        scalars = {
+            "charts/episodic_return": mean_ret, "charts/SPS": sps,
+            "charts/learning_rate": self.state["actor_opt"].param_groups[0]["lr"], **scalars,
+            "charts/collect_time": collect, "charts/learn_time": learn, "charts/eval_time": t_eval,
+            "charts/unstable_resets": self.unstable,
+            "charts/episodic_length": float(np.mean(self.ep_lengths)) if self.ep_lengths else float("nan"),
+            **{f"rewards/{k}": v for k, v in self.reward_terms.items()},
+            **{f"env/{k}": v for k, v in self.metrics.items()},
+        }
+        for k, v in scalars.items():
+            if not (isinstance(v, float) and math.isnan(v)):
+                self.writer.add_scalar(k, v, global_step)
+        if not self.quiet:
+            eta = (self.num_iterations - iteration) * self.batch_size / max(sps, 1)
+            ret_s = f"{mean_ret:.1f}" if self.ep_returns else "-"
+            ev = f" eval {eval_ret:.1f} ({t_eval:.1f}s)" if eval_ret is not None else ""
+            print(f"iter {iteration}/{self.num_iterations} step {global_step} return {ret_s}{ev} SPS {sps} "
+                  f"(collect {collect:.2f}s learn {learn:.2f}s) v_loss {scalars['losses/value_loss']:.4f} "
+                  + (f"cov {scalars['charts/cov_mean']:.3f} " if a.critic == "flow" else "")
+                  + "".join(f"{k} {v:.3g} " for k, v in self.metrics.items()) + f"ETA {eta / 60:.1f} min", flush=True)
+        if iteration % a.checkpoint_every == 0 or iteration == self.num_iterations or self.stop or (
+                a.keep_every and iteration % a.keep_every == 0):
+            self.save()
+
+    def save(self):
+        """checkpoint.pt (everything a resume needs) and policy.pt (the deployment policy), each written atomically;
+        with --keep-every, copies named by iteration, never overwritten."""
+        a, s, env = self.args, self.state, self.env
+        save_checkpoint(self.ckpt_path, {
+            "format": CHECKPOINT_FORMAT, **{k: s[k].state_dict() for k in
+                                            ("actor", "critic", "obs_norm", "cobs_norm", "actor_opt", "critic_opt")},
+            "reward_scaler": s["scaler"].state_dict(), "torch_rng": torch.get_rng_state(), "args": asdict(a),
+            "global_step": self.global_step, "iteration": self.iteration, "history": self.history,
+            "eval_history": self.eval_history, "wall_s": self.wall_before + time.time() - self.start_time,
+            "env_curriculum": env.curriculum_state(),
+        })
+        meta = {"format": "flowcritic-policy/1", "env": a.env, "critic": a.critic, "obs_dim": env.obs_dim,
+                "act_dim": env.act_dim, "action_low": self.act_low.tolist(), "action_high": self.act_high.tolist(),
+                "global_step": self.global_step, **env.export_metadata()}
+        export_policy(os.path.join(self.run_dir, "policy.pt"), s["actor"], s["obs_norm"], meta)
+        if a.keep_every and self.iteration % a.keep_every == 0:
+            for name in ("checkpoint", "policy"):
+                kept = os.path.join(self.run_dir, f"{name}_{self.iteration}.pt")
+                if not os.path.exists(kept):  # never overwritten
+                    shutil.copyfile(os.path.join(self.run_dir, f"{name}.pt"), f"{kept}.tmp")
+                    os.replace(f"{kept}.tmp", kept)
+
+    def finish(self):
+        """The run's summary (the paper's metric: the mean eval return over the last 10 % of training), written
+        to summary.json unless a signal stopped the run (then it is not finished)."""
+        a, global_step = self.args, self.global_step
+        wall = self.wall_before + time.time() - self.start_time  # over every start and resume of the run
+        summary = {"env": a.env, "critic": a.critic, "seed": a.seed, "preset": a.preset,
+                   "global_step": global_step, "eval_return": mean_last_tenth(self.eval_history, global_step),
+                   "episodic_return": None, "sps": int(global_step / wall), "wall_s": round(wall, 1),
+                   "bf16": self.bf16 if a.critic == "flow" else None, "cpu": cpu_name(), "run_dir": self.run_dir,
+                   "eval_curve": self.eval_history}
+        # Training episodes: the mean episodic return over the last 10 %, weighted by episode count.
+        last = [(r, n) for s, r, n in self.history if s >= 0.9 * global_step]
+        if last:
+            summary["episodic_return"] = float(np.average([r for r, _ in last], weights=[n for _, n in last]))
+        if self.stop:
+            name = signal.Signals(self.stop[0]).name
+            if not self.quiet and os.path.isfile(self.ckpt_path):
+                print(f"stopped by {name} at step {global_step}; checkpoint written; resume with: "
+                      f"python flowcritic.py --resume {self.ckpt_path}", flush=True)
+            summary["stopped_by"] = name
+            return summary
+        with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
+            json.dump(summary, f)
+        return summary
+
+
+# ----------------------------------------------------------------------------- command line
+
 def check_args(args):
     """Bad input fails before any work, with one clear line."""
     def need(ok, msg):
@@ -667,10 +1131,7 @@ def check_args(args):
          f"--mirror-coef and --mirror-augment need a task with a left-right mirror "
          f"({', '.join(k for k, c in envs.TASKS.items() if hasattr(c, 'mirror_maps'))}), got --env {args.env}")
     if args.init_from is not None and args.resume is None:  # a resumed run was initialised at its start
-        env = envs.make(args.env, 1, seed=args.seed, **kw)
-        obs_dim, act_dim = env.obs_dim, env.act_dim
-        env.close()
-        init_actor(load_init(args.init_from), Actor(obs_dim, act_dim, args.actor_hidden), Normalizer(obs_dim))
+        load_init(args.init_from)  # its widths against this run's are checked as it loads, before anything is written
     if args.track:
         try:
             import wandb  # noqa: F401
@@ -686,7 +1147,7 @@ def check_args(args):
         raise ValueError(f"{run_dir} already holds a run; continue it with --resume {os.path.join(run_dir, 'checkpoint.pt')} "
                          f"or choose another --run-dir")
     latest = os.path.join(run_dir, "checkpoint.pt")
-    if own and not args.bench and os.path.isfile(latest) and not os.path.samefile(latest, args.resume):
+    if own and os.path.isfile(latest) and not os.path.samefile(latest, args.resume):
         raise ValueError(f"--resume {args.resume}: continuing it in its folder would overwrite that folder's "
                          f"checkpoint.pt, another checkpoint; give --run-dir for a new folder")
 
@@ -699,478 +1160,6 @@ def run_folder(args):
     own = os.path.dirname(os.path.abspath(args.resume))
     run_dir = args.run_dir or own
     return run_dir, os.path.isdir(run_dir) and os.path.samefile(run_dir, own)
-
-
-def bf16_is_faster(hidden, obs_dim, states=1024, n=10):
-    """A quick measured check (~0.2 s) of the return sampling in bf16 vs fp32 on this machine's CPU.
-
-    bf16 pays on CPUs with AMX or avx512_bf16 at wide fields and is slower elsewhere; CPUs also round
-    bf16 differently, so the choice is made (and reported) per machine rather than fixed."""
-    field = VelocityField(obs_dim, hidden)
-    obs, eps = torch.randn(states, obs_dim), torch.randn(states, n)
-    times = {}
-    with torch.inference_mode():
-        for dtype in (torch.float32, torch.bfloat16):
-            f = copy.deepcopy(field).to(dtype)
-            sample_returns(f, obs[:256], eps[:256])
-            t0 = time.perf_counter()
-            for _ in range(3):
-                sample_returns(f, obs, eps)
-            times[dtype] = time.perf_counter() - t0
-    return times[torch.bfloat16] < 0.9 * times[torch.float32], times[torch.float32] / times[torch.bfloat16]
-
-
-def cpu_name():
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
-    except (OSError, StopIteration):
-        import platform
-
-        return platform.processor() or platform.machine()
-
-
-class Diverged(RuntimeError):
-    pass
-
-
-def evaluate_policy(env, actor, obs_norm, act_low, act_high):
-    """Mean return of the deterministic policy (actor mean, frozen normaliser): one episode per env.
-
-    The paper's evaluation protocol. Its own env instance (own seeds, own generators) and no random
-    draws from torch, so training is unchanged by it."""
-    obs = env.reset()
-    ret = torch.zeros(env.num_envs, dtype=torch.float64)
-    done = torch.zeros(env.num_envs, dtype=torch.bool)
-    with torch.inference_mode():
-        while not done.all():
-            action = actor.mean(obs_norm(obs) if obs_norm is not None else obs)
-            obs, reward, terminated, truncated, _ = env.step(torch.clamp(action, act_low, act_high))
-            ret += torch.where(done, 0.0, reward.double().cpu())
-            done |= (terminated | truncated).cpu()
-    return ret.mean().item()
-
-
-def mean_last_tenth(points, global_step):
-    """The paper's metric: the mean over the points (step, value) in the last 10 % of training."""
-    last = [v for s, v in points if s >= 0.9 * global_step]
-    return float(np.mean(last)) if last else None
-
-
-# ----------------------------------------------------------------------------- training (Algorithm 1)
-
-
-def train(args, max_iterations=None, quiet=False, iter_times=None):
-    check_args(args)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-        envs.MujocoVecEnv.num_threads = args.threads  # MuJoCo's batch threads too
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    ckpt = load_checkpoint(args.resume) if args.resume is not None else None
-    run_dir, _ = run_folder(args)
-    run_name = os.path.basename(os.path.normpath(run_dir))
-    N, T = args.num_envs, args.num_steps
-    batch_size = N * T
-    minibatch_size = batch_size // args.num_minibatches
-    num_iterations = args.total_timesteps // batch_size
-    if ckpt is not None and ckpt["iteration"] >= num_iterations:
-        # A finished run: nothing ran, so nothing is rewritten.
-        path = os.path.join(run_dir, "summary.json")
-        if not quiet:
-            print(f"nothing to do: the run is at step {ckpt['global_step']} and --total-timesteps is {args.total_timesteps}")
-        return json.load(open(path)) if os.path.isfile(path) else {"global_step": ckpt["global_step"]}
-    torch.manual_seed(args.seed)
-    np.random.seed(args.seed)
-
-    env_kwargs = json.loads(args.env_kwargs)
-    env = envs.make(args.env, N, seed=args.seed, device=str(device), **env_kwargs)
-    eval_env = envs.make(args.env, args.eval_episodes, seed=args.seed + 10_000, device=str(device), **env_kwargs) \
-        if args.eval_every else None
-    obs_dim, cobs_dim, act_dim = env.obs_dim, env.critic_obs_dim, env.act_dim
-    act_low, act_high = env.action_low.to(device), env.action_high.to(device)
-    if args.mirror_coef or args.mirror_augment:
-        mirror = [torch.as_tensor(m, device=device, dtype=torch.long if i % 2 == 0 else torch.float32)
-                  for i, m in enumerate(env.mirror_maps())]  # obs index, obs sign, action index, action sign
-    bf16, bf16_speedup = args.bf16 == "on", None
-    if args.critic == "flow" and args.bf16 == "auto":
-        bf16, bf16_speedup = (True, None) if device.type == "cuda" else bf16_is_faster(args.critic_hidden, cobs_dim)
-
-    actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_std).to(device)
-    critic = make_critic(cobs_dim, args).to(device)
-    critic.bf16 = bf16
-    obs_norm, cobs_norm = Normalizer(obs_dim).to(device), Normalizer(cobs_dim).to(device)
-    script_policy(actor, obs_norm)  # compiled now, while flowcritic.py on disk is the file this run executes
-    scaler = RewardScaler(N, args.gamma, device)
-    init_note = ""
-    if args.init_from is not None and ckpt is None:
-        src = load_init(args.init_from)
-        init_actor(src, actor, obs_norm)
-        shapes = lambda sd: {k: v.shape for k, v in sd.items()}
-        same = src["critic"] is not None and src["critic_kind"] == args.critic and \
-            shapes(src["critic"]) == shapes(critic.state_dict())
-        if same:  # with the reward scale its values are in (a fresh scale is biased low for ~1/(1-gamma) steps)
-            critic.load_state_dict(src["critic"])
-            cobs_norm.load_state_dict(src["cobs_norm"])
-            scaler.stats.load_state_dict(src["reward_stats"])
-        init_note = f"\ninitialised from {args.init_from}: actor and observation normaliser" + (
-            ", critic, reward scale" if same else "; the critic starts fresh (the source has none of this kind and shape)")
-    if args.critic_warmup:
-        init_note += f"\ncritic warm-up: the actor stays fixed for the first {args.critic_warmup} iterations"
-    # fused Adam: one kernel for all parameters, ~20 % of the update time at the cpu preset's small networks
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
-    global_step, iteration, history, eval_history, wall_before = 0, 0, [], [], 0.0
-    if ckpt is not None:
-        actor.load_state_dict(ckpt["actor"])
-        critic.load_state_dict(ckpt["critic"])
-        obs_norm.load_state_dict(ckpt["obs_norm"])
-        cobs_norm.load_state_dict(ckpt["cobs_norm"])
-        actor_opt.load_state_dict(ckpt["actor_opt"])
-        critic_opt.load_state_dict(ckpt["critic_opt"])
-        scaler.load_state_dict(ckpt["reward_scaler"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        global_step, iteration, wall_before = ckpt["global_step"], ckpt["iteration"], ckpt["wall_s"]
-        history, eval_history = [tuple(h) for h in ckpt["history"]], [tuple(h) for h in ckpt["eval_history"]]
-        env.load_curriculum_state(ckpt.get("env_curriculum", {}))  # e.g. Go2Stairs' terrain levels
-    if max_iterations is not None:
-        num_iterations = min(num_iterations, iteration + max_iterations)
-
-    os.makedirs(run_dir, exist_ok=True)
-    from torch.utils.tensorboard import SummaryWriter
-
-    writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project, config=vars(args), name=run_name, sync_tensorboard=True)
-    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
-    if not quiet:
-        sampling = "" if args.critic != "flow" else f", sampling in {'bf16' if bf16 else 'fp32'}" + (
-            f" (bf16 {bf16_speedup:.2f}x fp32 here)" if bf16_speedup else "")
-        print(f"{args.env}, critic {args.critic}, preset {args.preset}, seed {args.seed}, {device}{sampling}: "
-              f"{num_iterations - iteration} iterations of {N}x{T} to step {num_iterations * batch_size}\n"
-              f"run folder: {run_dir}   stop with Ctrl-C, resume with: python flowcritic.py --resume {ckpt_path}"
-              + init_note, flush=True)
-
-    obs_buf = torch.zeros(T, N, obs_dim, device=device)
-    cobs_buf = torch.zeros(T, N, cobs_dim, device=device)
-    act_buf = torch.zeros(T, N, act_dim, device=device)
-    logp_buf = torch.zeros(T, N, device=device)
-    rew_buf = torch.zeros(T, N, device=device)
-    term_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
-    done_buf = torch.zeros(T, N, dtype=torch.bool, device=device)
-
-    def save():
-        save_checkpoint(ckpt_path, {
-            "format": CHECKPOINT_FORMAT, "actor": actor.state_dict(), "critic": critic.state_dict(),
-            "obs_norm": obs_norm.state_dict(), "cobs_norm": cobs_norm.state_dict(),
-            "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
-            "reward_scaler": scaler.state_dict(), "torch_rng": torch.get_rng_state(), "args": asdict(args),
-            "global_step": global_step, "iteration": iteration, "history": history, "eval_history": eval_history,
-            "wall_s": wall_before + time.time() - start_time, "env_curriculum": env.curriculum_state(),
-        })
-        meta = {"format": "flowcritic-policy/1", "env": args.env, "critic": args.critic, "obs_dim": obs_dim,
-                "act_dim": act_dim, "action_low": act_low.tolist(), "action_high": act_high.tolist(),
-                "global_step": global_step, **env.export_metadata()}
-        export_policy(os.path.join(run_dir, "policy.pt"), actor, obs_norm, meta)
-        if args.keep_every and iteration % args.keep_every == 0:
-            for name in ("checkpoint", "policy"):
-                kept = os.path.join(run_dir, f"{name}_{iteration}.pt")
-                if not os.path.exists(kept):  # never overwritten
-                    shutil.copyfile(os.path.join(run_dir, f"{name}.pt"), f"{kept}.tmp")
-                    os.replace(f"{kept}.tmp", kept)
-
-    def run_eval():
-        t0 = time.time()
-        eval_env.load_curriculum_state(env.curriculum_state())  # a randomisation ramp's clock, levels where sizes match
-        ret = evaluate_policy(eval_env, actor, obs_norm if args.norm_obs else None, act_low, act_high)
-        eval_history.append((global_step, ret))
-        writer.add_scalar("eval/episodic_return", ret, global_step)
-        return ret, time.time() - t0
-
-    # Ctrl-C / SIGTERM (a scheduler's stop) end the current iteration, write a checkpoint and exit.
-    stop = []
-    def on_signal(signum, frame):
-        stop.append(signum)
-    handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} \
-        if threading.current_thread() is threading.main_thread() else {}
-
-    next_obs, next_cobs = env.reset(), env.critic_obs()
-    start_time, start_step = time.time(), global_step
-    if eval_env is not None and global_step == 0:
-        run_eval()
-    try:
-        while iteration < num_iterations and not stop:
-            iteration += 1
-            if args.anneal_lr:
-                for opt in (actor_opt, critic_opt):
-                    opt.param_groups[0]["lr"] = args.learning_rate * (1 - (iteration - 1) / (args.total_timesteps // batch_size))
-            t_collect = time.time()
-            ep_returns, ep_lengths, unstable, reward_terms, metrics = [], [], 0, {}, {}
-            # -- 1. collect N_e x T transitions with the current policy (Algorithm 1, line 3)
-            final_cobs, trunc_idx = [], []
-            with torch.inference_mode():
-                for step in range(T):
-                    obs_buf[step], cobs_buf[step] = next_obs, next_cobs
-                    dist = actor.dist(obs_norm(next_obs) if args.norm_obs else next_obs)
-                    action = dist.sample()
-                    if not torch.isfinite(action).all():
-                        raise Diverged(f"iteration {iteration}: non-finite actions (policy mean or std)")
-                    act_buf[step], logp_buf[step] = action, dist.log_prob(action).sum(-1)
-                    next_obs, reward, terminated, truncated, info = env.step(torch.clamp(action, act_low, act_high))
-                    next_cobs = env.critic_obs()
-                    done = terminated | truncated
-                    rew_buf[step] = scaler(reward, done) if args.scale_rewards else reward
-                    term_buf[step], done_buf[step] = terminated, done
-                    tr = torch.nonzero(truncated & ~terminated).squeeze(-1)
-                    if tr.numel():
-                        trunc_idx.append(step * N + tr)
-                        final_cobs.append(info["final_critic_obs"][tr])
-                    unstable += info.get("unstable", 0)
-                    if len(info["episode_return"]):
-                        ep_returns += info["episode_return"].tolist()
-                        ep_lengths += info["episode_length"].tolist()
-                    for k, v in info.get("reward_terms", {}).items():  # per-step batch means, for logging
-                        reward_terms[k] = reward_terms.get(k, 0.0) + v / T
-                    for k, v in info.get("metrics", {}).items():
-                        metrics[k] = metrics.get(k, 0.0) + v / T
-                    global_step += N
-            t_learn = time.time()
-
-            # -- 2. value samples of every state of the iteration in one batched pass (lines 5-8):
-            # s_0..s_{T-1}, the bootstrap state s_T, and the true final states of truncated episodes.
-            nrm = (lambda x: cobs_norm(x)) if args.norm_obs else (lambda x: x)
-            trunc_idx = torch.cat(trunc_idx) if trunc_idx else torch.zeros(0, dtype=torch.long, device=device)
-            states = torch.cat([cobs_buf.reshape(-1, cobs_dim), next_cobs] + final_cobs)
-            value, boot, kappa = critic.evaluate(nrm(states))
-            values, next_values = split_bootstrap(value, T, N, trunc_idx)
-            boots, next_boots = split_bootstrap(boot, T, N, trunc_idx)
-
-            # -- 3. advantages on V_trunc (Eq. 23-24) and the distributional return target z_hat (Eq. 15)
-            advantages = gae(rew_buf, values, next_values, term_buf, done_buf, args.gamma, args.gae_lambda)
-            targets = gae(rew_buf, boots, next_boots, term_buf, done_buf, args.gamma, args.gae_lambda) + boots
-            returns = advantages + values
-            # -- 4. CoV weights over the whole batch (Eq. 25-26); baselines and alpha = 0 use w = 1
-            if kappa is not None and args.cov_alpha > 0:
-                weights = cov_weights(kappa[:batch_size], args.cov_alpha)  # s_0..s_{T-1} only, in buffer order
-            else:
-                weights = torch.ones(batch_size, device=device)
-
-            # -- 5. K epochs of minibatch updates of the critic and the weighted PPO objective (lines 9-14)
-            b_obs = obs_norm(obs_buf.reshape(-1, obs_dim)) if args.norm_obs else obs_buf.reshape(-1, obs_dim)
-            b_cobs = nrm(cobs_buf.reshape(-1, cobs_dim))
-            b_act, b_logp = act_buf.reshape(-1, act_dim), logp_buf.reshape(-1)
-            b_adv, b_tgt = advantages.reshape(-1), targets.reshape(batch_size, -1)
-            critic.begin_update()
-            clipfracs, vclipfracs = [], []
-            for epoch in range(args.update_epochs):
-                perm = torch.randperm(batch_size, device=device)
-                for start in range(0, batch_size, minibatch_size):
-                    mb = perm[start : start + minibatch_size]
-                    v_loss = critic.loss(b_cobs[mb], b_tgt[mb])
-                    if args.critic == "flow":
-                        vclipfracs.append(critic.vclip_frac)
-
-                    dist = actor.dist(b_obs[mb])
-                    newlogp = dist.log_prob(b_act[mb]).sum(-1)
-                    logratio = newlogp - b_logp[mb]
-                    mb_adv = b_adv[mb]
-                    if args.norm_adv:
-                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                    if args.mirror_coef or args.mirror_augment:  # the policy at the mirrored states M s
-                        m_obs = obs_buf.reshape(-1, obs_dim)[mb][:, mirror[0]] * mirror[1]
-                        m_dist = actor.dist(obs_norm(m_obs) if args.norm_obs else m_obs)
-                    if args.mirror_augment:  # rsl_rl: the old log-probability of the mirrored sample is the sample's
-                        m_logratio = m_dist.log_prob(b_act[mb][:, mirror[2]] * mirror[3]).sum(-1) - b_logp[mb]
-                        pg_loss = weighted_ppo_loss(torch.cat([logratio, m_logratio]), mb_adv.repeat(2),
-                                                    weights[mb].repeat(2), args.clip_coef)
-                    else:
-                        pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
-                    if args.mirror_coef:  # the mirrored state's mean against the mirror of this state's mean
-                        mirror_loss = (m_dist.mean - dist.mean.detach()[:, mirror[2]] * mirror[3]).pow(2).mean()
-                        pg_loss = pg_loss + args.mirror_coef * mirror_loss
-                    entropy = dist.entropy().sum(-1).mean()
-                    # Critic and actor share no parameters: one backward pass gives each its own gradient.
-                    critic_opt.zero_grad(set_to_none=True)
-                    actor_opt.zero_grad(set_to_none=True)
-                    (v_loss + pg_loss - args.ent_coef * entropy).backward()
-                    nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
-                    nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
-                    critic_opt.step()
-                    if iteration > args.critic_warmup:
-                        actor_opt.step()
-                    with torch.no_grad():
-                        approx_kl = ((logratio.exp() - 1) - logratio).mean()
-                        clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean())
-            for name, x in (("value loss", v_loss), ("policy loss", pg_loss), ("actor parameters", actor.parameters()),
-                            ("critic parameters", critic.parameters())):
-                if not all(torch.isfinite(p).all() for p in ([x] if torch.is_tensor(x) else x)):
-                    raise Diverged(f"iteration {iteration}: non-finite {name}")
-
-            # The normalisers move only between iterations: rollout, values and update see the same stats.
-            if args.norm_obs:
-                obs_norm.update(obs_buf)
-                cobs_norm.update(cobs_buf)
-
-            # -- 6. evaluation, logging, checkpoints
-            eval_ret, t_eval = None, 0.0
-            if eval_env is not None and (global_step // args.eval_every > (global_step - batch_size) // args.eval_every
-                                         or iteration == num_iterations):
-                eval_ret, t_eval = run_eval()
-            now = time.time()
-            if iter_times is not None:
-                iter_times.append(now - t_collect - t_eval)
-            sps = int((global_step - start_step) / (now - start_time))
-            var_y = returns.var()
-            explained_var = (1 - (returns - values).var() / var_y).item() if var_y > 0 else float("nan")
-            mean_ret = float(np.mean(ep_returns)) if ep_returns else float("nan")
-            if ep_returns:
-                history.append((global_step, mean_ret, len(ep_returns)))
-            scalars = {
-                "charts/episodic_return": mean_ret, "charts/SPS": sps,
-                "charts/learning_rate": actor_opt.param_groups[0]["lr"],
-                "charts/value_mean": values.mean().item(), "charts/weight_min": weights.min().item(),
-                "charts/weight_max": weights.max().item(),
-                "charts/cov_mean": kappa[:batch_size].mean().item() if kappa is not None else float("nan"),
-                "charts/collect_time": t_learn - t_collect, "charts/learn_time": now - t_learn - t_eval,
-                "charts/eval_time": t_eval,
-                "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
-                "losses/entropy": entropy.item(), "losses/approx_kl": approx_kl.item(),
-                **({"losses/mirror_loss": mirror_loss.item()} if args.mirror_coef else {}),
-                "losses/clipfrac": torch.stack(clipfracs).mean().item(), "losses/explained_variance": explained_var,
-                "charts/unstable_resets": unstable,
-                "charts/episodic_length": float(np.mean(ep_lengths)) if ep_lengths else float("nan"),
-                **{f"rewards/{k}": v for k, v in reward_terms.items()},
-                **{f"env/{k}": v for k, v in metrics.items()},
-            }
-            if args.critic == "flow":
-                scalars["losses/flow_loss"] = v_loss.item()
-                scalars["losses/vclip_frac"] = torch.stack(vclipfracs).mean().item()
-            for k, v in scalars.items():
-                if not (isinstance(v, float) and math.isnan(v)):
-                    writer.add_scalar(k, v, global_step)
-            if not quiet:
-                eta = (num_iterations - iteration) * batch_size / max(sps, 1)
-                ret_s = f"{mean_ret:.1f}" if ep_returns else "-"
-                ev = f" eval {eval_ret:.1f} ({t_eval:.1f}s)" if eval_ret is not None else ""
-                print(f"iter {iteration}/{num_iterations} step {global_step} return {ret_s}{ev} SPS {sps} "
-                      f"(collect {t_learn - t_collect:.2f}s learn {now - t_learn - t_eval:.2f}s) "
-                      f"v_loss {scalars['losses/value_loss']:.4f} "
-                      + (f"cov {scalars['charts/cov_mean']:.3f} " if kappa is not None else "")
-                      + "".join(f"{k} {v:.3g} " for k, v in metrics.items()) + f"ETA {eta / 60:.1f} min", flush=True)
-            if iteration % args.checkpoint_every == 0 or iteration == num_iterations or stop or (
-                    args.keep_every and iteration % args.keep_every == 0):
-                save()
-    except Diverged as e:
-        kept = f"the last good checkpoint is kept: {ckpt_path}" if os.path.isfile(ckpt_path) else "no checkpoint was written"
-        raise Diverged(f"diverged at {e}; {kept}") from None
-    finally:
-        for s, h in handlers.items():
-            signal.signal(s, h)
-        writer.close()
-        env.close()
-        if eval_env is not None:
-            eval_env.close()
-
-    wall = wall_before + time.time() - start_time  # over every start and resume of the run
-    summary = {"env": args.env, "critic": args.critic, "seed": args.seed, "preset": args.preset,
-               "global_step": global_step, "eval_return": mean_last_tenth(eval_history, global_step),
-               "episodic_return": None, "sps": int(global_step / wall), "wall_s": round(wall, 1), "bf16": bf16 if args.critic == "flow" else None,
-               "cpu": cpu_name(), "run_dir": run_dir, "eval_curve": eval_history}
-    # Training episodes: the mean episodic return over the last 10 %, weighted by episode count.
-    last = [(r, n) for s, r, n in history if s >= 0.9 * global_step]
-    if last:
-        summary["episodic_return"] = float(np.average([r for r, _ in last], weights=[n for _, n in last]))
-    if stop:
-        name = signal.Signals(stop[0]).name
-        if not quiet and os.path.isfile(ckpt_path):
-            print(f"stopped by {name} at step {global_step}; checkpoint written; resume with: "
-                  f"python flowcritic.py --resume {ckpt_path}", flush=True)
-        summary["stopped_by"] = name
-        return summary  # a stopped run has no summary.json: the run is not finished
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump(summary, f)
-    return summary
-
-
-# ----------------------------------------------------------------------------- benchmark
-
-def benchmark(args):
-    """Iteration time of flow vs mse at the given config, and GFLOP/s of the return sampling."""
-    torch.set_num_threads(args.threads or os.cpu_count())
-    print(f"{args.env}, preset {args.preset} ({args.num_envs}x{args.num_steps}, critic {list(args.critic_hidden)}), "
-          f"CPU: {cpu_name()}, {torch.get_num_threads()} threads")
-    dims = [args.critic_hidden[0]] * len(args.critic_hidden)
-    x = torch.randn(8192, dims[0])
-    w = torch.randn(dims[0], dims[0])
-    peaks = {}
-    for dt in (torch.float32, torch.bfloat16):
-        a, b = x.to(dt), w.to(dt)
-        for _ in range(3):
-            a @ b
-        t0 = time.perf_counter()
-        for _ in range(20):
-            a @ b
-        peaks[dt] = 2 * a.shape[0] * b.shape[0] * b.shape[1] * 20 / (time.perf_counter() - t0) / 1e9
-    print(f"matmul peak ({x.shape[0]}x{dims[0]} @ {dims[0]}x{dims[0]}): fp32 {peaks[torch.float32]:.0f} GFLOP/s, "
-          f"bf16 {peaks[torch.bfloat16]:.0f} GFLOP/s")
-
-    n_states = (args.num_steps + 1) * args.num_envs
-    env = envs.make(args.env, args.num_envs, seed=0, **json.loads(args.env_kwargs))
-    obs_dim = env.critic_obs_dim
-    field, cobs_norm = VelocityField(obs_dim, args.critic_hidden), Normalizer(obs_dim)
-    if args.resume:  # a trained field (e.g. runs/ant_flow/checkpoint.pt) for the bf16-vs-fp32 comparison
-        ckpt = load_checkpoint(args.resume)
-        field.load_state_dict({k[len("field."):]: v for k, v in ckpt["critic"].items()})
-        cobs_norm.load_state_dict(ckpt["cobs_norm"])
-    env.reset()
-    states = [env.critic_obs()]  # real states: the first steps of episodes under random actions
-    while len(states) * args.num_envs < n_states:
-        lo, hi = env.action_low, env.action_high
-        env.step(lo + (hi - lo) * torch.rand(args.num_envs, env.act_dim))
-        states.append(env.critic_obs())
-    env.close()
-    sizes = [obs_dim + 2, *args.critic_hidden, 1]
-    flops_per_eval = 2 * sum(sizes[i + 1] * sizes[i] for i in range(1, len(sizes) - 1)) + 2 * 2 * sizes[1]
-    flops = n_states * args.n_samples * args.ode_steps * flops_per_eval + 2 * n_states * obs_dim * sizes[1]
-    obs = cobs_norm(torch.cat(states)[:n_states])
-    eps = torch.randn(n_states, args.n_samples)
-    res = {}
-    for name, bf16 in (("fp32", False), ("bf16", True)):
-        f = copy.deepcopy(field).to(torch.bfloat16) if bf16 else field
-        with torch.inference_mode():
-            sample_returns(f, obs[:4096], eps[:4096], args.ode_steps)
-            t0 = time.perf_counter()
-            z = sample_returns(f, obs, eps, args.ode_steps)
-            el = time.perf_counter() - t0
-        res[name] = z
-        peak = peaks[torch.bfloat16 if bf16 else torch.float32]
-        print(f"return sampling {name}: {n_states} states x {args.n_samples} samples x {args.ode_steps} steps "
-              f"in {el:.2f}s = {flops / el / 1e9:.0f} GFLOP/s ({flops / el / 1e9 / peak:.0%} of {name} matmul peak)")
-    v32, v16 = truncated_mean(res["fp32"], args.trunc_m), truncated_mean(res["bf16"], args.trunc_m)
-    c32, c16 = coefficient_of_variation(res["fp32"]), coefficient_of_variation(res["bf16"])
-    rel = ((c32 - c16).abs() / c32.abs().clamp_min(1e-3)).median()
-    print(f"bf16 vs fp32 ({'trained field: ' + args.resume if args.resume else 'untrained field'}): "
-          f"|dV_trunc| mean {(v32 - v16).abs().mean():.2e} max {(v32 - v16).abs().max():.2e} "
-          f"(|V_trunc| mean {v32.abs().mean():.2f}), CoV median relative difference {rel:.2%}")
-
-    import tempfile
-
-    # Interleaved rounds, so that a machine whose load changes affects both critics alike.
-    it = {"mse": [], "flow": []}
-    for _ in range(3):
-        for critic in it:
-            times = []
-            with tempfile.TemporaryDirectory() as tmp:
-                a = replace(args, critic=critic, bench=False, resume=None, run_dir=tmp, total_timesteps=10**12,
-                            checkpoint_every=10**9, eval_every=0)
-                train(a, max_iterations=4, quiet=True, iter_times=times)
-            it[critic] += times[1:]  # the first iteration pays one-off allocation costs
-    times = {c: float(np.median(v)) for c, v in it.items()}
-    for critic in it:
-        print(f"{critic}: {times[critic]:.2f} s/iteration = {args.num_envs * args.num_steps / times[critic]:.0f} env steps/s")
-    print(f"flow / mse iteration time: {times['flow'] / times['mse']:.2f}x")
 
 
 def cli(cls, argv, default):
@@ -1207,30 +1196,19 @@ def parse_args(argv):
         ckpt = load_checkpoint(args.resume)
         known = {f for f in Args.__dataclass_fields__}
         saved = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["args"].items() if k in known})
-        saved = replace(saved, run_dir=None, resume=args.resume, bench=False)
+        saved = replace(saved, run_dir=None, resume=args.resume)
         args = cli(Args, argv, saved)  # flags not given keep the run's values
         for k in known - RUNTIME_FIELDS:
             if getattr(args, k) != getattr(saved, k):
                 raise ValueError(f"--resume continues a run as it was: --{k.replace('_', '-')} is "
                                  f"{getattr(saved, k)!r} in that run (got {getattr(args, k)!r}); start a new run instead")
-        if args.bench and saved.critic != "flow":
-            raise ValueError(f"--bench --resume compares a trained flow field in bf16 and fp32: {args.resume} is a "
-                             f"--critic {saved.critic} run")
-    check_args(args)
-    return args
+    return args  # validated once, by train()
 
 
 def main():
     try:
-        args = parse_args(sys.argv[1:])
-    except ValueError as e:
-        sys.exit(f"error: {e}")
-    if args.bench:
-        benchmark(args)
-        return
-    try:
-        summary = train(args)
-    except Diverged as e:
+        summary = train(parse_args(sys.argv[1:]))
+    except (ValueError, Diverged) as e:  # bad input (before any work) or a diverged run: one line
         sys.exit(f"error: {e}")
     print(json.dumps(summary))
     if "stopped_by" in summary:
