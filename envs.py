@@ -4,21 +4,17 @@
     envs = make("Pusher-v5", num_envs=8)        # any other Gymnasium id runs through Gymnasium's vector env
     envs = make("Go2", 64, randomize=False)     # a task's settings as options; bad ones raise ValueError first
     envs = make("Go2Clutter", 512)              # also Go2Stairs: the Go2 tasks, domain randomisation on
-    python envs.py --bench --env Ant --num-envs 1024
 
 The built-in tasks reproduce Gymnasium's <Name>-v5 at default arguments (same XML from the installed
 gymnasium package, observation, reward, termination, reset noise, frame skip, 1000-step limit);
-test_flowcritic.py checks this step by step against Gymnasium. CPU only, no rendering.
+test_flowcritic.py checks this step by step against Gymnasium. CPU only, no rendering. The throughput
+benchmark is results/env_bench.py.
 """
-import argparse
 import ctypes
 import glob
 import inspect
 import numbers
 import os
-import signal
-import sys
-import time
 
 import gymnasium as gym
 import mujoco
@@ -119,14 +115,9 @@ class Batch:
     def bind(self, name):
         """A state field as a writable (N, ...) view of the state rows, else a read-only derived field."""
         shape = np.shape(getattr(self._data, name))
-        components = {"qpos": mujoco.mjtState.mjSTATE_QPOS, "qvel": mujoco.mjtState.mjSTATE_QVEL,
-                      "act": mujoco.mjtState.mjSTATE_ACT, "ctrl": mujoco.mjtState.mjSTATE_CTRL,
-                      "mocap_pos": mujoco.mjtState.mjSTATE_MOCAP_POS, "mocap_quat": mujoco.mjtState.mjSTATE_MOCAP_QUAT,
-                      "qfrc_applied": mujoco.mjtState.mjSTATE_QFRC_APPLIED,
-                      "xfrc_applied": mujoco.mjtState.mjSTATE_XFRC_APPLIED, "time": mujoco.mjtState.mjSTATE_TIME}
-        if name in components:
-            size = ctypes.c_int()
-            ptr = self.lib.mjb_stateComponent(self.handle, int(components[name]), ctypes.byref(size))
+        if name in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied", "time"):
+            size, component = ctypes.c_int(), getattr(mujoco.mjtState, f"mjSTATE_{name.upper()}")
+            ptr = self.lib.mjb_stateComponent(self.handle, int(component), ctypes.byref(size))
             offset = (ptr - self.lib.mjb_state(self.handle)) // 8
             return self.state[:, offset:offset + size.value].reshape((self.num_envs,) + shape)
         size, elem = ctypes.c_int(), ctypes.c_int()
@@ -218,6 +209,9 @@ def _check_common(where, num_envs, seed, device):
         raise ValueError(f"{where}: device {device} requested, but CUDA is not available")
 
 
+AT_LEAST_1 = (lambda v: v >= 1, ">= 1")  # a limit (MujocoVecEnv.limits)
+
+
 def _option(where, key, value, default):
     """value as the task stores it, if it is of the default's kind (a bool only a bool, numbers not NaN)."""
     if isinstance(default, bool):
@@ -273,9 +267,10 @@ class MujocoVecEnv:
     unstable (MuJoCo's divergence warnings, non-finite values) end as truncated with their last valid
     observation as final_obs and zero reward, start a new episode, and are counted in info["unstable"].
 
-    Every public setting of a task (a class attribute: frame_skip, reset_noise_scale, ...) is also a
-    keyword option, checked against the default's type. After close() every method and state view
-    raises RuntimeError.
+    Every public setting of a task (a class attribute: frame_skip, reset_noise_scale, ...; a task may
+    override `default_config` instead) is also a keyword option, checked against the default's type and
+    `limits`. A task that needs state sized by its options or model builds it in `setup`. After close()
+    every method and state view raises RuntimeError.
     """
 
     xml: str = ""
@@ -284,26 +279,27 @@ class MujocoVecEnv:
     fields: tuple = ()  # derived mjData fields the task reads, beyond the state (qpos, qvel, ctrl)
     post_constraint: bool = False  # mj_rnePostConstraint after each step (cfrc_ext), as Gymnasium does
     num_threads: int = os.cpu_count() or 1
-    positive_options = ("frame_skip", "max_episode_steps", "num_threads")
+    # option: (test, what the error says it must be), checked after the type
+    limits = {"frame_skip": AT_LEAST_1, "max_episode_steps": AT_LEAST_1, "num_threads": AT_LEAST_1}
 
     @classmethod
-    def option_names(cls):
-        return sorted(k for k in dir(cls) if not k.startswith("_") and k not in ("fields", "positive_options")
-                      and not callable(getattr(cls, k)) and not isinstance(getattr(cls, k), property))
+    def default_config(cls):
+        """Every option and its default: the task's public settings."""
+        return {k: getattr(cls, k) for k in dir(cls) if not k.startswith("_") and k not in ("fields", "limits")
+                and not callable(getattr(cls, k)) and not isinstance(getattr(cls, k), property)}
 
     @classmethod
     def check_args(cls, num_envs, seed=0, device="cpu", **options):
         """The options as the task stores them; ValueError (one line) on anything it cannot run with."""
-        where = cls.__name__
+        where, defaults = cls.__name__, cls.default_config()
         _check_common(where, num_envs, seed, device)
-        valid = cls.option_names()
-        unknown = sorted(set(options) - set(valid))
+        unknown = sorted(set(options) - set(defaults))
         if unknown:
-            raise ValueError(f"{where}: unknown option {', '.join(unknown)}; valid: {', '.join(valid)}")
-        options = {k: _option(where, k, v, getattr(cls, k)) for k, v in options.items()}
-        for k in cls.positive_options:
-            if options.get(k, getattr(cls, k)) < 1:
-                raise ValueError(f"{where}: {k} must be >= 1, got {options[k]}")
+            raise ValueError(f"{where}: unknown option {', '.join(unknown)}; valid: {', '.join(sorted(defaults))}")
+        options = {k: _option(where, k, v, defaults[k]) for k, v in options.items()}
+        for k, (ok, must) in cls.limits.items():
+            if not ok(options.get(k, defaults[k])):
+                raise ValueError(f"{where}: {k} must be {must}, got {options[k]}")
         if "xml" in options:
             cls._check_xml(where, options["xml"])
         return options
@@ -328,7 +324,7 @@ class MujocoVecEnv:
             raise ValueError(f"{where}: xml {xml!r} is another robot: joint {got!r} where the task has {name!r}")
 
     def __init__(self, num_envs, seed=0, device="cpu", **options):
-        for k, v in self.check_args(num_envs, seed, device, **options).items():
+        for k, v in {**self.default_config(), **self.check_args(num_envs, seed, device, **options)}.items():
             setattr(self, k, v)
         self.name = type(self).__name__
         self.num_envs, self.device = num_envs, torch.device(device)
@@ -352,10 +348,14 @@ class MujocoVecEnv:
         self.ep_length = np.zeros(num_envs, dtype=np.int64)
         self.batch.reset()  # a valid state for the sizes below; reset() draws the first episodes
         self.batch.forward()
+        self.setup(seed)
         self.obs_dim, self.critic_obs_dim = (o.shape[1] for o in self._observe())
 
     def load_model(self):
         return mujoco.MjModel.from_xml_path(self.xml)
+
+    def setup(self, seed):
+        """The task's own state (buffers, generators), once the options and the batch are in place."""
 
     # ------------------------------------------------------------------ task interface
     def observation(self):
@@ -388,13 +388,14 @@ class MujocoVecEnv:
     def export_metadata(self):
         return {}
 
-    _curriculum = ()  # names of the arrays a curriculum keeps (its per-env levels, a ramp's step count)
+    _curriculum = ()  # names of the arrays a curriculum keeps (its per-env levels)
 
     def curriculum_state(self):
         """A curriculum's per-env state, kept in a run's checkpoint so that a resumed run goes on from it."""
         return {k: torch.as_tensor(getattr(self, k)).clone() for k in self._curriculum}
 
     def load_curriculum_state(self, state):
+        """Restore what curriculum_state() kept; other keys (a past version's) and other sizes are ignored."""
         for k in self._curriculum:
             if k in state and tuple(state[k].shape) == getattr(self, k).shape:
                 getattr(self, k)[:] = state[k].numpy()
@@ -831,138 +832,6 @@ def check_make(name, num_envs, seed=0, device="cpu", **kwargs):
         raise _unknown_env(name)
 
 
-# ---------------------------------------------------------------- benchmark
-def rollout_state(env):
-    """The batch's state rows (mjSTATE_INTEGRATION) as mujoco.rollout's full-physics state rows."""
-    scratch, spec = mujoco.MjData(env.model), mujoco.mjtState.mjSTATE_FULLPHYSICS
-    state = np.empty((env.num_envs, mujoco.mj_stateSize(env.model, spec)))
-    for i in range(env.num_envs):
-        mujoco.mj_setState(env.model, scratch, env.batch.state[i], mujoco.mjtState.mjSTATE_INTEGRATION)
-        mujoco.mj_getState(env.model, scratch, state[i], spec)
-    return state
-
-
-def rollout_limit(env, threads):
-    """Bare mujoco.rollout from the env's current states, same model and frame skip: physics only (no
-    observation, reward, reset or mj_rnePostConstraint), the C limit the benchmark compares against.
-    Returns step(ctrl [N, nu]) -> the full-physics states after one control step, and the thread pool."""
-    from mujoco import rollout
-
-    model, fs, n = env.model, env.frame_skip, env.num_envs
-    state = rollout_state(env)
-    pool, datas = rollout.Rollout(nthread=threads), [mujoco.MjData(model) for _ in range(threads)]
-    out, sens = np.empty((n, fs, state.shape[1])), np.empty((n, fs, model.nsensordata))
-
-    def step(ctrl):
-        pool.rollout([model] * n, datas, state, np.repeat(ctrl[:, None], fs, axis=1), nstep=fs, state=out,
-                     sensordata=sens, skip_checks=True, initial_warmstart=None, chunk_size=max(1, n // (threads * 10)))
-        state[:] = out[:, -1]
-        return state
-
-    return step, pool
-
-
-def bench(env_name, num_envs, steps, gym_envs, threads, rounds=5):
-    """Steps/s of this module vs bare mujoco.rollout (the C limit) vs Gymnasium's SyncVectorEnv.
-
-    Same model, envs, random actions and frame skip for this module and the rollout limit (which
-    skips everything but physics: no observation, reward, reset or mj_rnePostConstraint). The three
-    run in interleaved rounds, so load from other processes hits them alike; each figure is its total
-    env steps over its total time. Also printed: steps per CPU-second, which load affects less.
-    Returns one dict per implementation: envs, env_steps timed, steps_per_s, steps_per_cpu_s.
-    """
-    env = make(env_name, num_envs, num_threads=threads)
-    env.reset()
-    lo, hi = env.action_low, env.action_high
-
-    def run_envs(n):
-        for _ in range(n):
-            env.step(lo + (hi - lo) * torch.rand(num_envs, env.act_dim))
-        return n * num_envs
-
-    step_limit, pool = rollout_limit(env, threads)
-    rng, (ctrl_lo, ctrl_hi) = np.random.default_rng(0), env.model.actuator_ctrlrange.T
-
-    def run_rollout(n):
-        for _ in range(n):
-            step_limit(rng.uniform(ctrl_lo, ctrl_hi, (num_envs, env.model.nu)))
-        return n * num_envs
-
-    runs = [("envs.py (this module)", num_envs, run_envs, steps),
-            (f"bare mujoco.rollout, {threads} threads (limit)", num_envs, run_rollout, steps)]
-    genv = None
-    if f"{env_name}-v5" in gym.registry:
-        genv = gym.make_vec(f"{env_name}-v5", num_envs=gym_envs, vectorization_mode="sync")
-        genv.reset(seed=0)
-
-        def run_gym(n):
-            for _ in range(n):
-                genv.step(genv.action_space.sample())
-            return n * gym_envs
-
-        # about a quarter of the others' env steps, so that it takes a similar time
-        runs.append(("gymnasium SyncVectorEnv", gym_envs, run_gym, max(rounds, steps * num_envs // (4 * gym_envs))))
-
-    wall, cpu, done = [0.0] * len(runs), [0.0] * len(runs), [0] * len(runs)
-    for _, _, fn, n in runs:
-        fn(max(1, n // (2 * rounds)))  # warm-up
-    for _ in range(rounds):
-        for k, (_, _, fn, n) in enumerate(runs):
-            t0, c0 = time.perf_counter(), time.process_time()
-            done[k] += fn(n // rounds)
-            wall[k] += time.perf_counter() - t0
-            cpu[k] += time.process_time() - c0
-    env.close(), pool.close()
-    if genv is not None:
-        genv.close()
-    rows = [{"implementation": label, "envs": n_envs, "env_steps": done[k], "steps_per_s": done[k] / wall[k],
-             "steps_per_cpu_s": done[k] / max(cpu[k], 1e-9)} for k, (label, n_envs, _, _) in enumerate(runs)]
-
-    print(f"\n{env_name}: {num_envs} envs, frame_skip {env.frame_skip}, {threads} threads, {rounds} interleaved "
-          f"rounds, load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs\n")
-    print("| implementation | envs | steps/s | vs rollout limit | vs SyncVectorEnv | steps per CPU-second |")
-    print("|---|---:|---:|---:|---:|---:|")
-    sps = [r["steps_per_s"] for r in rows]
-    for r in rows:
-        vs_sync = f"{r['steps_per_s'] / sps[2]:.2f}x" if len(rows) > 2 else "-"
-        print(f"| {r['implementation']} | {r['envs']} | {r['steps_per_s']:,.0f} | {r['steps_per_s'] / sps[1]:.2f}x "
-              f"| {vs_sync} | {r['steps_per_cpu_s']:,.0f} |")
-    return rows
-
-
-class OneLineParser(argparse.ArgumentParser):
-    def error(self, message):  # argparse would print its usage block too: bad input gets one line
-        sys.exit(f"error: {message}")
-
-
-def positive_int(text):
-    if int(text) < 1:  # int() raising ValueError gives argparse's "invalid positive_int value"
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
-    return int(text)
-
-
-def main():
-    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # piped into `head`: end quietly, as Unix tools do
-    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bench", action="store_true", help="run the throughput benchmark")
-    p.add_argument("--env", default="Ant", choices=list(TASKS), help="built-in task name")
-    p.add_argument("--num-envs", type=positive_int, default=1024)
-    p.add_argument("--steps", type=positive_int, default=50, help="batched steps timed per implementation")
-    p.add_argument("--gym-envs", type=positive_int, default=16, help="envs in Gymnasium's SyncVectorEnv")
-    p.add_argument("--threads", type=positive_int, default=os.cpu_count() or 1,
-                   help="threads for MuJoCo's batch and the rollout limit")
-    p.add_argument("--rounds", type=positive_int, default=5, help="interleaved timing rounds; each times steps/rounds")
-    args = p.parse_args()
-    if args.steps < args.rounds:
-        p.error(f"--steps {args.steps} is less than --rounds {args.rounds} (each round times steps / rounds)")
-    if not args.bench:
-        if len(sys.argv) > 1:
-            p.error("the options set up --bench, the only thing this command runs; add --bench")
-        p.print_help()
-    else:
-        bench(args.env, args.num_envs, args.steps, args.gym_envs, args.threads, args.rounds)
-
-
 # ---------------------------------------------------------------- Go2 locomotion
 # Unitree Go2 velocity tracking after legged_gym / unitree_rl_gym (Go2RoughCfg): 200 Hz physics, 50 Hz
 # policy, PD (kp 20, kd 0.5) at the physics rate, target = default + 0.25 * action, torques clipped to the
@@ -990,6 +859,65 @@ GO2_MIRROR = {"base_ang_vel": ([0, 1, 2], [-1.0, 1.0, -1.0]), "projected_gravity
               "command": ([0, 1, 2], [1.0, -1.0, -1.0]), "joint_pos": GO2_MIRROR_LEGS, "joint_vel": GO2_MIRROR_LEGS,
               "last_action": GO2_MIRROR_LEGS, "gait_clock": ([0, 1], [-1.0, -1.0])}
 
+
+def go2_default_config():
+    """Every Go2 option and its default; envs.make("Go2", n, **options) sets any of them (checked against the
+    default's type and GO2_LIMITS). Rough terrain is another task (Go2Stairs, Go2Clutter) with its own additions."""
+    return dict(
+        kp=20.0, kd=0.5, action_scale=0.25, action_clip=100.0,  # legged_gym's PD: target = default + 0.25 action
+        noise=True,  # GO2_OBS_NOISE on the policy observation
+        randomize=True,  # a draw of GO2_RANDOMIZATION at every episode start, and pushes
+        # The chance that a draw is a corner of the GO2_RANDOMIZATION box (every quantity at one end of its range,
+        # each end with chance 1/2): uniform draws come near a corner almost never (all 15 within 10 % of an end:
+        # 0.2^15 ~ 3e-11), yet a real robot can sit at several edges at once.
+        randomize_corner_prob=0.0,
+        push_interval_steps=750, push_velocity=1.0,  # legged_gym: the base's xy velocity set at random every 15 s
+        # legged_gym convention: each term is scale * term * dt, the sum clipped at 0
+        reward_scales=dict(
+            tracking_lin_vel=1.0, tracking_ang_vel=0.5, lin_vel_z=-2.0, ang_vel_xy=-0.05, orientation=-5.0,
+            torques=-2e-4, dof_acc=-2.5e-7, action_rate=-0.01, feet_air_time=1.0, collision=-1.0,
+            dof_pos_limits=-10.0, stand_still=-0.1, gait_contact=0.0, gait_swing_height=0.0,
+            base_height=-20.0,  # legged_gym's term (its Go2 scale is 0): without it PPO settles in a 0.14 m crouch
+        ),
+        tracking_sigma=0.25,  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
+        feet_air_time_target=0.5,  # s, feet_air_time pays (air time - this) at each touchdown; playground Go1: 0.1
+        # A gait clock (walk-these-ways, unitree_rl_gym's humanoids): a phase running at this many cycles per second
+        # from 0 at each episode start, shown to the policy as (sin, cos) of 2 pi phase after its other terms; the
+        # gait_* rewards score the feet against its trot. 0: no clock (the 45-dim frame).
+        gait_frequency=0.0,
+        foot_height_target=0.1,  # m, gait_swing_height's apex
+        # The share of each swing that gait_swing_height's reference holds at the apex (0: walk-these-ways' triangle,
+        # which lets a swing cross a riser on its way down).
+        gait_swing_hold=0.0,
+        command_range=np.array([1.0, 0.6, 1.0]),  # |vx|, |vy| m/s, |yaw rate| rad/s
+        command_resample_steps=250,  # every 5 s
+        zero_command_prob=0.1,  # whole command zero: learn to stand
+        # legged_gym commands.heading_command: draw a heading in [-pi, pi] instead of a yaw rate; the yaw-rate
+        # command then steers to it (0.5 x heading error, clipped to the range), so episodes walk straight lines,
+        # which a terrain curriculum that counts distance needs. The policy sees a yaw-rate command either way.
+        heading_command=False,
+        forward_commands=False,  # vx drawn from [0, command_range[0]] (forward only, as the parkour recipes)
+        spawn_height=0.36,  # legged_gym's 0.42 lands more robots kneeling at kp 20
+        max_roll=0.8, max_pitch=1.0,  # rad: beyond either the episode ends, as on base contact
+        # Policy observation frames: the current one, then the history - 1 before it (what the policy saw, noise
+        # included; at an episode start the current frame repeated). With joint damping 0-3 a single frame cannot
+        # tell a stiff joint from a free one; a few frames of action and response can (RMA, HIMLoco).
+        history=1,
+        # the critic's terrain heights on stairs and clutter: a yaw-aligned grid around the base, m
+        height_points_x=np.linspace(-0.4, 0.8, 7), height_points_y=np.linspace(-0.3, 0.3, 5),
+    )
+
+
+FINITE_POSITIVE = (lambda v: 0 < v < np.inf, "a finite number > 0")
+GO2_LIMITS = {  # option: (test, what the error says it must be), beyond the default's type
+    "command_resample_steps": AT_LEAST_1, "push_interval_steps": AT_LEAST_1, "history": AT_LEAST_1,
+    "tracking_sigma": FINITE_POSITIVE, "foot_height_target": FINITE_POSITIVE, "feet_air_time_target": FINITE_POSITIVE,
+    "gait_frequency": (lambda v: 0 <= v < np.inf, "a finite number >= 0 (0: no clock)"),
+    "gait_swing_hold": (lambda v: 0 <= v < 1, "in [0, 1)"),
+    "randomize_corner_prob": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+}
+
+
 # Domain randomisation: what differs between published Go2 models and the real robot, drawn uniformly per env
 # at every episode start (randomize=True; IMU and encoder noise is GO2_OBS_NOISE, switched by noise=True).
 # Source keys as in shared/go2_facts.md: MEN Menagerie go2.xml, RLG unitree_rl_gym training, RLG-62 its PR #62
@@ -1016,10 +944,26 @@ GO2_RANDOMIZATION = {  # name: (low, high)
 GO2_SOLIMP = np.array([[0.9, 0.95, 0.001], [0.015, 1.0, 0.022]])
 
 
+def domain_randomize(rng, n, corner_prob=0.0):
+    """n draws of GO2_RANDOMIZATION, {name: [n]}: uniform over each range, except that with chance corner_prob a
+    draw is a corner of the table's box (every quantity at one end of its range, each end with chance 1/2)."""
+    draw = {k: rng.uniform(low, high, n) for k, (low, high) in GO2_RANDOMIZATION.items()}
+    if corner_prob > 0:
+        corner = rng.random(n) < corner_prob
+        for k, (low, high) in GO2_RANDOMIZATION.items():
+            draw[k][corner] = np.where(rng.random(corner.sum()) < 0.5, low, high)
+    return draw
+
+
 def quat_rotate_inverse(q, v):
     """Rotate world vectors v [N, 3] into the frames of unit quaternions q [N, 4] (w, x, y, z)."""
     w, u = q[:, :1], q[:, 1:]
     return v * (2 * w**2 - 1) - 2 * w * np.cross(u, v) + 2 * u * np.sum(u * v, 1, keepdims=True)
+
+
+def yaw_of(q):
+    """Heading [N] of unit quaternions q [N, 4] (w, x, y, z)."""
+    return np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
 
 
 # Reward terms (legged_gym names and definitions; orientation and stand_still from mujoco_playground Go1).
@@ -1058,21 +1002,6 @@ def reward_action_rate(action, action_prev):
 def reward_feet_air_time(air_time, first_contact, cmd, target=0.5):
     moving = np.linalg.norm(cmd[:, :2], axis=1) > 0.1
     return np.sum((air_time - target) * first_contact, 1) * moving
-
-
-def reward_feet_height(swing_peak, first_contact, cmd, target):
-    # mujoco_playground Go1 feet_height: (swing peak / max_foot_height - 1)^2 at each touchdown; here the peak
-    # is the height above the terrain under the foot, and only while moving, as feet_air_time.
-    moving = np.linalg.norm(cmd[:, :2], axis=1) > 0.1
-    return np.sum((swing_peak / target - 1) ** 2 * first_contact, 1) * moving
-
-
-def reward_feet_clearance(foot_height, foot_vel_xy, target):
-    # mujoco_playground Go1 _cost_feet_clearance: sum over feet |foot z - max_foot_height| * sqrt(|foot xy velocity|).
-    # A stance foot does not move, so it is paid over each swing, step by step, where feet_height's cost falls on
-    # the touchdown step alone and legged_gym's clip at 0 cancels most of it (results/go2.md). Here z is the
-    # height above the terrain under the foot, and the velocity the foot's mean over the control step.
-    return np.sum(np.abs(foot_height - target) * np.sqrt(np.linalg.norm(foot_vel_xy, axis=-1)), 1)
 
 
 def gait_feet_phase(phase):
@@ -1122,117 +1051,34 @@ def reward_base_height(height, target=0.28):
 
 
 class Go2(MujocoVecEnv):
-    """Go2 velocity tracking on flat ground. Any setting below is also a keyword option, e.g.
-    envs.make("Go2", n, noise=False, randomize=False) for deterministic tests and deploy parity:
-    noise switches the observation noise, randomize the per-episode draw of GO2_RANDOMIZATION and the
-    pushes. Critic observation: the noise-free policy observation, then base linear velocity (body
-    frame, x2), foot contacts (4) and the GO2_RANDOMIZATION parameters of the episode (the model's own
-    values with randomize=False)."""
+    """Go2 velocity tracking on flat ground; options: go2_default_config(). envs.make("Go2", n, noise=False,
+    randomize=False) gives deterministic tests and deploy parity. Critic observation: the noise-free policy
+    observation, then base linear velocity (body frame, x2), foot contacts (4) and the GO2_RANDOMIZATION
+    parameters of the episode (the model's own values with randomize=False)."""
 
     xml = os.path.join(GO2_ASSETS, "scene.xml")
     frame_skip = 4  # 4 x 0.005 s physics steps per 0.02 s policy step
     fields = ("sensordata",)
-    kp, kd, action_scale, action_clip = 20.0, 0.5, 0.25, 100.0
-    noise, randomize = True, True
-    # Our choice, not from the recipes: the chance that an env's draw is a corner of the GO2_RANDOMIZATION box
-    # (every quantity at one end of its range, each end with chance 1/2). Uniform draws come near a corner
-    # almost never (all 15 within 10 % of an end: 0.2^15 ~ 3e-11), yet a real robot can sit at several edges.
-    randomize_corner_prob = 0.0
-    # Our choice, not from the recipes: a curriculum on the randomisation. Over the first randomize_ramp env steps
-    # (summed over envs, as a training run counts them) every drawn quantity and the push speed widen linearly from
-    # the model's own value to the table's full range; 0: the full range from the start. The README's chain learned
-    # to walk unrandomised and switched the table on in a second stage; the ramp is that switch spread over one run.
-    randomize_ramp = 0
-    reward_scales = {  # legged_gym convention: each term is scale * term * dt, the sum clipped at 0
-        "tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5, "lin_vel_z": -2.0, "ang_vel_xy": -0.05,
-        "orientation": -5.0, "torques": -2e-4, "dof_acc": -2.5e-7, "action_rate": -0.01,
-        "feet_air_time": 1.0, "feet_height": 0.0, "feet_clearance": 0.0, "collision": -1.0, "dof_pos_limits": -10.0,
-        "stand_still": -0.1, "gait_contact": 0.0, "gait_swing_height": 0.0,
-        "base_height": -20.0,  # legged_gym's term (its Go2 scale is 0): without it PPO settles in a 0.14 m crouch
-    }
-    # A gait clock (walk-these-ways, unitree_rl_gym's humanoids): a phase running at this many cycles per second
-    # from 0 at each episode start, shown to the policy as (sin, cos) of 2 pi phase after its other terms; the
-    # gait_* rewards score the feet against its trot. 0: no clock (the 45-dim frame).
-    gait_frequency = 0.0
-    tracking_sigma = 0.25  # legged_gym rewards.tracking_sigma: tracking terms are exp(-error^2 / sigma)
-    # m: feet_height's swing peak and feet_clearance's height (playground Go1 max_foot_height), gait_swing_height's apex
-    foot_height_target = 0.1
-    # gait_swing_height's reference: the share of each swing held at foot_height_target (0: the triangle).
-    # Ours: the triangle lets a swing cross a riser on its way down; a blind policy's hind feet stopped at 15 cm ones.
-    gait_swing_hold = 0.0
-    # feet_air_time pays (air time - this) at each touchdown: legged_gym 0.5 s, mujoco_playground Go1/Go2 0.1 s.
-    # At 0.5 s short swings (the shipped policy's average ~0.12 s) are charged at every step; standing never is.
-    feet_air_time_target = 0.5
-    command_range = np.array([1.0, 0.6, 1.0])  # |vx|, |vy| m/s, |yaw rate| rad/s
-    command_resample_steps = 250  # every 5 s
-    # legged_gym commands.heading_command: draw a heading in [-pi, pi] instead of a yaw rate; the yaw-rate
-    # command then steers to it (0.5 x heading error, clipped to the range), so episodes walk straight lines,
-    # which a terrain curriculum that counts distance needs. The policy sees a yaw-rate command either way.
-    # Every command with a nonzero part is steered (command_nonzero_prob's yaw entry then has no effect).
-    heading_command = False
-    zero_command_prob = 0.1  # whole command zero: learn to stand
-    # mujoco_playground Go1/Go2 joystick command_config.b: the chance that each of vx, vy, yaw rate keeps its draw
-    # (else 0), so pure forward, sideways and turning commands, as a joystick gives them, are frequent.
-    command_nonzero_prob = (1.0, 1.0, 1.0)
-    # vx drawn from [0, command_range[0]] instead of +-: a task walked forward only, as the deploy loop's stairs
-    # check and the parkour recipes (Cheng et al., Extreme Parkour: forward commands only) ask of it.
-    forward_commands = False
-    spawn_height = 0.36  # legged_gym: 0.42, from where 40% of robots land kneeling at kp 20 (0.36: 26%)
-    max_roll, max_pitch = 0.8, 1.0
-    push_interval_steps, push_velocity = 750, 1.0
-    # Policy observation frames: the current one, then the history - 1 before it (what the policy saw, noise
-    # included; at an episode start the current frame repeated). With joint damping 0-3 a single frame cannot
-    # tell a stiff joint from a free one; a few frames of action and response can (RMA, HIMLoco).
-    history = 1
-
-    positive_options = MujocoVecEnv.positive_options + ("command_resample_steps", "push_interval_steps", "history")
-    _curriculum = ("env_steps",)
+    limits = {**MujocoVecEnv.limits, **GO2_LIMITS}
 
     @classmethod
-    def check_args(cls, num_envs, seed=0, device="cpu", **options):
-        options = super().check_args(num_envs, seed, device, **options)
-        for k in ("tracking_sigma", "foot_height_target", "feet_air_time_target"):
-            if not 0 < options.get(k, getattr(cls, k)) < np.inf:
-                raise ValueError(f"{cls.__name__}: {k} must be a finite number > 0, got {options[k]}")
-        if not 0 <= options.get("gait_frequency", cls.gait_frequency) < np.inf:
-            raise ValueError(f"{cls.__name__}: gait_frequency must be a finite number >= 0 (0: no clock), "
-                             f"got {options['gait_frequency']}")
-        if not 0 <= options.get("gait_swing_hold", cls.gait_swing_hold) < 1:
-            raise ValueError(f"{cls.__name__}: gait_swing_hold must be in [0, 1), got {options['gait_swing_hold']}")
-        if options.get("randomize_ramp", cls.randomize_ramp) < 0:
-            raise ValueError(f"{cls.__name__}: randomize_ramp must be >= 0 env steps (0: no ramp), "
-                             f"got {options['randomize_ramp']}")
-        if not 0 <= options.get("randomize_corner_prob", cls.randomize_corner_prob) <= 1:
-            raise ValueError(f"{cls.__name__}: randomize_corner_prob must be in [0, 1], "
-                             f"got {options['randomize_corner_prob']}")
-        if not all(0 <= p <= 1 for p in options.get("command_nonzero_prob", cls.command_nonzero_prob)):
-            raise ValueError(f"{cls.__name__}: command_nonzero_prob must be 3 probabilities in [0, 1], "
-                             f"got {list(options['command_nonzero_prob'])}")
-        return options
+    def default_config(cls):
+        return {**super().default_config(), **go2_default_config()}
 
-    def __init__(self, num_envs, seed=0, device="cpu", **options):
-        opts = self.check_args(num_envs, seed, device, **options)  # before the buffers below are sized
-        self.rng = np.random.default_rng(seed)
-        n = num_envs
-        clock = opts.get("gait_frequency", self.gait_frequency) > 0
-        self.obs_scales = dict(GO2_OBS_SCALES, **({"gait_clock": [1.0, 1.0]} if clock else {}))
+    def setup(self, seed):
+        n, m = self.num_envs, self.model
+        self.rng = np.random.default_rng(seed)  # legged_gym's batched draws: one generator for every env
+        self.obs_scales = dict(GO2_OBS_SCALES, **({"gait_clock": [1.0, 1.0]} if self.gait_frequency else {}))
         self.frame_dim = sum(len(s) for s in self.obs_scales.values())
         self.obs_noise = np.concatenate([GO2_OBS_NOISE.get(k, 0.0) * np.array(s) for k, s in self.obs_scales.items()])
-        self.past = np.zeros((n, opts.get("history", self.history) - 1, self.frame_dim))  # newest first
-        self.gait_tick = np.zeros(n, dtype=np.int64)  # control steps since the episode start
+        self.past = np.zeros((n, self.history - 1, self.frame_dim))  # the frames before the current one, newest first
         self.fresh = np.ones(n, dtype=bool)  # episode just started: no frames before the current one
+        self.gait_tick = np.zeros(n, dtype=np.int64)  # control steps since the episode start
         self.commands, self.origin = np.zeros((n, 3)), np.zeros((n, 3))
         self.heading, self.steering = np.zeros(n), np.zeros(n, dtype=bool)
         self.last_action, self.tau = np.zeros((n, 12)), np.zeros((n, 12))
         self.air_time, self.last_contact = np.zeros((n, 4)), np.zeros((n, 4), dtype=bool)
-        self.first_contact = np.zeros((n, 4), dtype=bool)
-        self.swing_peak = np.zeros((n, 4))  # highest foot height above the terrain since its last contact
-        self.swing_peak_at_touchdown = np.zeros((n, 4))
-        self.params = {k: np.zeros(n) for k in GO2_RANDOMIZATION}  # this episode's draw, per env
-        self.env_steps = np.zeros(1)  # steps of all envs so far: randomize_ramp's clock, kept by checkpoints
-        super().__init__(num_envs, seed=seed, device=device, **options)
-
-        m = self.model
+        self.first_contact, self.air_time_at_touchdown = np.zeros((n, 4), dtype=bool), np.zeros((n, 4))
         self.torque_limits = m.actuator_ctrlrange[:, 1].copy()
         self._low, self._high = np.full(12, -self.action_clip), np.full(12, self.action_clip)
         self.action_low, self.action_high = self._t(self._low), self._t(self._high)
@@ -1242,69 +1088,56 @@ class Go2(MujocoVecEnv):
         self.target = np.tile(GO2_DEFAULT_Q, (n, 1))  # the joint target in force (latency delays a new one)
         self.base_id = m.body("base").id
         self.foot_radius = m.geom_size[m.geom("FL_foot").id, 0]
-        nominal = {"joint_damping": m.dof_damping[6], "joint_friction": m.dof_frictionloss[6],
-                   "armature": m.dof_armature[6], "friction": m.geom_friction[:, 0].max(),
-                   "kp_factor": 1.0, "kd_factor": 1.0, "motor_strength": 1.0,
-                   "log10_impratio": np.log10(m.opt.impratio), "elliptic_cone": float(m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC),
-                   "contact_softness": 0.0}
-        self.nominal = {k: float(nominal.get(k, 0.0)) for k in GO2_RANDOMIZATION}
-        for k, v in self.params.items():  # the model's own values until randomize draws new ones
-            v[:] = self.nominal[k]
-        if self.randomize:  # per-env copies of the model and option fields that _randomize_model draws
+        own = {"joint_damping": m.dof_damping[6], "joint_friction": m.dof_frictionloss[6],
+               "armature": m.dof_armature[6], "friction": m.geom_friction[:, 0].max(),
+               "kp_factor": 1.0, "kd_factor": 1.0, "motor_strength": 1.0, "log10_impratio": np.log10(m.opt.impratio),
+               "elliptic_cone": float(m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC)}
+        # this episode's draw per env: the model's own values until randomize draws new ones
+        self.params = {k: np.full(n, float(own.get(k, 0.0))) for k in GO2_RANDOMIZATION}
+        if self.randomize:  # per-env copies of the model and option fields a draw is written into
             for k in ("dof_damping", "dof_frictionloss", "dof_armature", "geom_friction", "geom_solimp", "body_mass",
                       "body_ipos", "opt.impratio", "opt.cone"):
                 setattr(self, k.replace(".", "_"), self.batch.expand(k))  # views: close() drops them
 
-    # ------------------------------------------------------------------ state views
+    # ------------------------------------------------------------------ state
     def sensor(self, name):
         adr, dim = self.model.sensor(name).adr[0], self.model.sensor(name).dim[0]
         return self.sensordata[:, adr:adr + dim]
 
-    @property
-    def base_quat(self):
-        return self.qpos[:, 3:7]
-
-    @property
-    def base_lin_vel(self):  # body frame
-        return quat_rotate_inverse(self.base_quat, self.qvel[:, 0:3])
-
-    @property
-    def base_ang_vel(self):  # imu gyro, body frame
-        return self.sensor("imu_gyro")
-
-    @property
-    def projected_gravity(self):
-        g = np.zeros((self.num_envs, 3))
-        g[:, 2] = -1.0
-        return quat_rotate_inverse(self.sensor("imu_quat"), g)
-
-    @property
-    def gait_phase(self):  # [N] in [0, 1): the gait clock's phase, as go2_deploy's controller counts it
-        return (self.gait_tick * self.dt * self.gait_frequency) % 1
-
-    @property
-    def joint_pos(self):
-        return self.qpos[:, 7:]
-
-    @property
-    def joint_vel(self):
-        return self.qvel[:, 6:]
-
     def contacts(self, names):
         return np.concatenate([self.sensor(f"{n}_contact") for n in names], 1) > 0
 
-    @property
-    def foot_contacts(self):
-        return self.contacts(["FL_foot", "FR_foot", "RL_foot", "RR_foot"])
-
-    @property
-    def foot_pos(self):  # [N, 4, 3]: world positions of the foot spheres' centres
-        return np.stack([self.sensor(f"{f}_foot_pos") for f in ("FL", "FR", "RL", "RR")], 1)
+    base_quat = property(lambda self: self.qpos[:, 3:7])
+    base_lin_vel = property(lambda self: quat_rotate_inverse(self.base_quat, self.qvel[:, 0:3]))  # body frame
+    base_ang_vel = property(lambda self: self.sensor("imu_gyro"))  # body frame
+    projected_gravity = property(lambda self: quat_rotate_inverse(self.sensor("imu_quat"),
+                                                                  np.tile([0.0, 0.0, -1.0], (self.num_envs, 1))))
+    # [N] in [0, 1): the gait clock's phase, as go2_deploy's controller counts it
+    gait_phase = property(lambda self: (self.gait_tick * self.dt * self.gait_frequency) % 1)
+    joint_pos = property(lambda self: self.qpos[:, 7:])
+    joint_vel = property(lambda self: self.qvel[:, 6:])
+    foot_contacts = property(lambda self: self.contacts(["FL_foot", "FR_foot", "RL_foot", "RR_foot"]))
+    # [N, 4, 3]: world positions of the foot spheres' centres
+    foot_pos = property(lambda self: np.stack([self.sensor(f"{f}_foot_pos") for f in ("FL", "FR", "RL", "RR")], 1))
 
     @property
     def foot_height(self):  # [N, 4]: the lowest point of each foot sphere above the terrain under it
         pos = self.foot_pos
         return pos[..., 2] - self.foot_radius - self.terrain_height(pos[..., :2])
+
+    def terrain_height(self, xy):
+        """Terrain height under world points xy [N, ..., 2], the first axis the envs."""
+        return np.zeros(xy.shape[:-1])
+
+    def height_samples(self):
+        """A yaw-aligned grid of terrain heights around each robot, as base height above them (the
+        privileged terrain input of Go2Stairs and Go2Clutter)."""
+        px, py = np.meshgrid(self.height_points_x, self.height_points_y, indexing="ij")
+        yaw = yaw_of(self.base_quat)
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        px, py = px.ravel()[None], py.ravel()[None]
+        xy = self.qpos[:, None, :2] + np.stack([c * px - s * py, s * px + c * py], -1)
+        return np.clip(self.qpos[:, 2:3] - 0.3 - self.terrain_height(xy), -1, 1)
 
     # ------------------------------------------------------------------ observations
     def obs_terms(self):
@@ -1315,10 +1148,6 @@ class Go2(MujocoVecEnv):
             angle = 2 * np.pi * self.gait_phase
             terms["gait_clock"] = np.stack([np.sin(angle), np.cos(angle)], 1)
         return terms
-
-    def set_state(self, qpos, qvel):
-        self.fresh[:] = True  # a new state: the frames before it are not its history
-        return super().set_state(qpos, qvel)
 
     def clean_observation(self):
         return np.concatenate([v * np.array(self.obs_scales[k]) for k, v in self.obs_terms().items()], 1)
@@ -1333,6 +1162,16 @@ class Go2(MujocoVecEnv):
         self.fresh[:] = False
         return np.concatenate([obs, self.past.reshape(len(obs), -1)], 1)
 
+    def set_state(self, qpos, qvel):
+        self.fresh[:] = True  # a new state: the frames before it are not its history
+        return super().set_state(qpos, qvel)
+
+    def privileged(self):
+        return [self.base_lin_vel * 2.0, self.foot_contacts.astype(float), np.stack(list(self.params.values()), 1)]
+
+    def critic_observation(self):
+        return np.concatenate([self.clean_observation()] + self.privileged(), 1)
+
     def mirror_maps(self):
         """(obs index, obs sign, action index, action sign): GO2_MIRROR over the policy observation's frames."""
         index, sign, start = [], [], 0
@@ -1344,18 +1183,11 @@ class Go2(MujocoVecEnv):
         frames = np.arange(self.history)[:, None] * self.frame_dim  # the newest frame first, as observation() stacks
         return (index + frames).ravel(), np.tile(sign, self.history), *GO2_MIRROR_LEGS
 
-    def privileged(self):
-        return [self.base_lin_vel * 2.0, self.foot_contacts.astype(float), np.stack(list(self.params.values()), 1)]
-
-    def critic_observation(self):
-        return np.concatenate([self.clean_observation()] + self.privileged(), 1)
-
     # ------------------------------------------------------------------ physics
     def pre_step(self):
         if self.history > 1:  # the frame the policy acts on becomes the newest past one
             self.past = np.concatenate([self._obs[:, None, :self.frame_dim], self.past[:, :-1]], 1)
-        return {"qd": self.joint_vel.copy(), "action": self.last_action.copy(),
-                "foot_xy": self.foot_pos[..., :2] if self.reward_scales["feet_clearance"] else None}
+        return {"qd": self.joint_vel.copy(), "action": self.last_action.copy()}
 
     def physics_step(self, action):
         # legged_gym's PD at the physics rate; self.tau keeps the last substep's torques, as legged_gym does.
@@ -1374,7 +1206,6 @@ class Go2(MujocoVecEnv):
             if self.batch.step(1):
                 failed |= self.batch.status != 0
         self.target = new_target
-        self.env_steps += self.num_envs
         self._post_physics()
         return np.flatnonzero(failed)
 
@@ -1388,10 +1219,6 @@ class Go2(MujocoVecEnv):
         self.air_time += self.dt
         self.air_time_at_touchdown = self.air_time.copy()
         self.air_time *= ~filt
-        if self.reward_scales["feet_height"]:  # terrain lookups under the feet cost time on clutter
-            self.swing_peak_at_touchdown = np.maximum(self.swing_peak, self.foot_height)
-            self.swing_peak = self.swing_peak_at_touchdown * ~contact
-
         t = self.ep_length + 1
         resample = np.flatnonzero(t % self.command_resample_steps == 0)
         if len(resample):
@@ -1400,14 +1227,12 @@ class Go2(MujocoVecEnv):
             self._steer(self.steering)
         if self.randomize:
             push = np.flatnonzero(t % self.push_interval_steps == 0)
-            vxy = self.rng.uniform(-1, 1, (len(push), 2)) * self.push_velocity * self.randomize_scale
-            self.qvel[push, 0:2] = vxy
+            self.qvel[push, 0:2] = self.rng.uniform(-1, 1, (len(push), 2)) * self.push_velocity
 
+    # ------------------------------------------------------------------ commands
     def _resample_commands(self, rows):
         n = len(rows)
         cmd = self.rng.uniform(-1, 1, (n, 3)) * self.command_range
-        if min(self.command_nonzero_prob) < 1:
-            cmd *= self.rng.random((n, 3)) < self.command_nonzero_prob
         if self.forward_commands:
             cmd[:, 0] = np.abs(cmd[:, 0])
         cmd[np.linalg.norm(cmd[:, :2], axis=1) < 0.2, :2] = 0.0  # legged_gym: tiny xy commands are zero
@@ -1419,9 +1244,7 @@ class Go2(MujocoVecEnv):
             self._steer(rows[self.steering[rows]])
 
     def _steer(self, rows):
-        q = self.base_quat[rows]
-        yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
-        error = (self.heading[rows] - yaw + np.pi) % (2 * np.pi) - np.pi
+        error = (self.heading[rows] - yaw_of(self.base_quat[rows]) + np.pi) % (2 * np.pi) - np.pi
         self.commands[rows, 2] = np.clip(0.5 * error, -self.command_range[2], self.command_range[2])
 
     # ------------------------------------------------------------------ task
@@ -1438,15 +1261,12 @@ class Go2(MujocoVecEnv):
             "action_rate": reward_action_rate(action, before["action"]),
             "feet_air_time": reward_feet_air_time(self.air_time_at_touchdown, self.first_contact, cmd,
                                                   self.feet_air_time_target),
-            "feet_height": reward_feet_height(self.swing_peak_at_touchdown, self.first_contact, cmd,
-                                              self.foot_height_target),
-            "feet_clearance": 0.0 if before["foot_xy"] is None else reward_feet_clearance(
-                self.foot_height, (self.foot_pos[..., :2] - before["foot_xy"]) / self.dt, self.foot_height_target),
             "collision": reward_collision(self.contacts([f"{l}_{p}" for p in ("thigh", "calf")
                                                          for l in ("FL", "FR", "RL", "RR")])),
             "dof_pos_limits": reward_dof_pos_limits(q, self.soft_low, self.soft_high),
             "stand_still": reward_stand_still(q, GO2_DEFAULT_Q, cmd),
             "gait_contact": reward_gait_contact(self.foot_contacts, self.gait_phase, cmd),
+            # the foot heights cost terrain lookups (on clutter): only when scored
             "gait_swing_height": 0.0 if not self.reward_scales["gait_swing_height"] else reward_gait_swing_height(
                 self.foot_height, self.gait_phase, cmd, self.foot_height_target, self.gait_swing_hold),
             "base_height": reward_base_height(self.qpos[:, 2] - self.terrain_height(self.qpos[:, :2])),
@@ -1462,42 +1282,12 @@ class Go2(MujocoVecEnv):
         base_contact = self.contacts(["base"])[:, 0]
         return base_contact | (np.abs(roll) > self.max_roll) | (np.abs(pitch) > self.max_pitch)
 
+    # ------------------------------------------------------------------ episodes
     def spawn_origin(self, rows):
         return np.zeros((len(rows), 3))
 
-    def terrain_height(self, xy):
-        """Terrain height under world points xy [N, ..., 2], the first axis the envs."""
-        return np.zeros(xy.shape[:-1])
-
-    height_points_x, height_points_y = np.linspace(-0.4, 0.8, 7), np.linspace(-0.3, 0.3, 5)
-
-    def height_samples(self):
-        """A yaw-aligned grid of terrain heights around each robot, as base height above them (the
-        privileged terrain input of Go2Stairs and Go2Clutter)."""
-        px, py = np.meshgrid(self.height_points_x, self.height_points_y, indexing="ij")
-        q = self.base_quat
-        yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
-        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        px, py = px.ravel()[None], py.ravel()[None]
-        xy = self.qpos[:, None, :2] + np.stack([c * px - s * py, s * px + c * py], -1)
-        return np.clip(self.qpos[:, 2:3] - 0.3 - self.terrain_height(xy), -1, 1)
-
-    @property
-    def randomize_scale(self):
-        """How far the draws reach from the model's own values towards the table's ends (randomize_ramp)."""
-        return min(1.0, self.env_steps[0] / self.randomize_ramp) if self.randomize_ramp else 1.0
-
-    def _randomize_model(self, rows):
-        """A new draw of GO2_RANDOMIZATION for envs `rows`, written into their copies of the model."""
-        for k, (low, high) in GO2_RANDOMIZATION.items():
-            self.params[k][rows] = self.rng.uniform(low, high, len(rows))
-        if self.randomize_corner_prob > 0:
-            corner = rows[self.rng.random(len(rows)) < self.randomize_corner_prob]
-            for k, (low, high) in GO2_RANDOMIZATION.items():
-                self.params[k][corner] = np.where(self.rng.random(len(corner)) < 0.5, low, high)
-        if (s := self.randomize_scale) < 1:
-            for k, v in self.params.items():
-                v[rows] = self.nominal[k] + s * (v[rows] - self.nominal[k])
+    def _write_model(self, rows):
+        """This episode's params of envs `rows` into their copies of the model."""
         p, m, b = {k: v[rows] for k, v in self.params.items()}, self.model, self.base_id
         self.dof_damping[rows, 6:] = p["joint_damping"][:, None]  # leg joints (dofs 0-5: the free base)
         self.dof_frictionloss[rows, 6:] = p["joint_friction"][:, None]
@@ -1516,7 +1306,9 @@ class Go2(MujocoVecEnv):
         # legged_gym reset_idx: batched draws from one generator, written into the batch's state rows.
         n = len(rows)
         if self.randomize:
-            self._randomize_model(rows)
+            for k, v in domain_randomize(self.rng, n, self.randomize_corner_prob).items():
+                self.params[k][rows] = v
+            self._write_model(rows)
         self.origin[rows] = self.spawn_origin(rows)
         yaw = self.rng.uniform(-np.pi, np.pi, n)
         self.batch.reset(rows)
@@ -1527,8 +1319,7 @@ class Go2(MujocoVecEnv):
         self.batch.forward(rows)
         self._resample_commands(rows)
         self.last_action[rows], self.target[rows] = 0.0, GO2_DEFAULT_Q
-        self.air_time[rows], self.last_contact[rows], self.swing_peak[rows] = 0.0, False, 0.0
-        self.gait_tick[rows] = 0
+        self.air_time[rows], self.last_contact[rows], self.gait_tick[rows] = 0.0, False, 0
         self.fresh[rows] = True
         self.ep_return[rows] = 0.0
         self.ep_length[rows] = 0
@@ -1608,34 +1399,37 @@ class Go2Stairs(Go2):
     sees a 7 x 5 grid of terrain heights around the robot (x -0.4..0.8 m, y -0.3..0.3 m, yaw-aligned)."""
 
     xml = os.path.join(GO2_ASSETS, "scene_stairs.xml")
-    heading_command = True  # as legged_gym on rough terrain: a yaw-rate command walks circles inside the pit
-    init_min_level, init_max_level = 0, 3  # the first level of each env: uniform in init_min_level .. init_max_level
-    # legged_gym terrain.curriculum: False keeps every env on its first level,
-    # so the hard rises stay in the batch instead of the robots that fail them moving down to the easy ones.
-    curriculum = True
-    _curriculum = Go2._curriculum + ("level",)
-    height_map_res = 0.02
+    _curriculum = ("level",)
 
-    def __init__(self, num_envs, seed=0, device="cpu", **options):
-        super().__init__(num_envs, seed=seed, device=device, **options)
-        rng = np.random.default_rng(seed + 1)
-        self.level = rng.integers(self.init_min_level, self.init_max_level + 1, num_envs)
+    @classmethod
+    def default_config(cls):
+        return {**super().default_config(),
+                "heading_command": True,  # as legged_gym on rough terrain: a yaw-rate command walks circles in the pit
+                "init_min_level": 0, "init_max_level": 3,  # each env's first level: uniform in min .. max
+                # legged_gym terrain.curriculum; False keeps every env on its first level, so the hard rises stay
+                # in the batch instead of the robots that fail them moving down to the easy ones
+                "curriculum": True,
+                "height_map_res": 0.02}  # m, the rasterised terrain's cell
 
     @classmethod
     def check_args(cls, num_envs, seed=0, device="cpu", **options):
         options = super().check_args(num_envs, seed, device, **options)
-        low, high = (options.get(k, getattr(cls, k)) for k in ("init_min_level", "init_max_level"))
+        low, high = ({**cls.default_config(), **options}[k] for k in ("init_min_level", "init_max_level"))
         if not 0 <= high < STAIRS_LEVELS:
             raise ValueError(f"Go2Stairs: init_max_level must be in [0, {STAIRS_LEVELS - 1}], got {high}")
         if not 0 <= low <= high:
-            raise ValueError(f"Go2Stairs: init_min_level must be in [0, init_max_level], "
-                             f"got {options['init_min_level']}")
+            raise ValueError(f"Go2Stairs: init_min_level must be in [0, init_max_level], got {low}")
         return options
 
     def load_model(self):
         model = super().load_model()
         self._build_height_map(model)
         return model
+
+    def setup(self, seed):
+        super().setup(seed)
+        self.level = np.random.default_rng(seed + 1).integers(self.init_min_level, self.init_max_level + 1,
+                                                              self.num_envs)
 
     def _build_height_map(self, m):
         # Rasterise the static boxes once; heights under the robot are then array lookups.
@@ -1706,10 +1500,14 @@ class Go2Clutter(Go2):
     asked for less than 1 m leave the level as it is. clutter_levels = 1: every obstacle at full height."""
 
     fields = Go2.fields + ("mocap_pos", "mocap_quat")  # the obstacles' poses, per env
-    clutter_radius, clutter_clear = 2.5, 1.0  # m; 24 obstacles on the 2.5 m disk: ~1.2 per m^2
-    clutter_levels, init_max_level = 1, 3
-    positive_options = Go2.positive_options + ("clutter_levels",)
-    _curriculum = Go2._curriculum + ("level",)
+    limits = {**Go2.limits, "clutter_levels": AT_LEAST_1, "init_max_level": (lambda v: v >= 0, ">= 0")}
+    _curriculum = ("level",)
+
+    @classmethod
+    def default_config(cls):
+        return {**super().default_config(),
+                "clutter_radius": 2.5, "clutter_clear": 1.0,  # m; 24 obstacles on the 2.5 m disk: ~1.2 per m^2
+                "clutter_levels": 1, "init_max_level": 3}
 
     def load_model(self):
         spec = mujoco.MjSpec.from_file(self.xml)
@@ -1727,19 +1525,12 @@ class Go2Clutter(Go2):
                                         for k, count, *_ in GO2_CLUTTER for i in range(count)])
         return model
 
-    @classmethod
-    def check_args(cls, num_envs, seed=0, device="cpu", **options):
-        options = super().check_args(num_envs, seed, device, **options)
-        if options.get("init_max_level", cls.init_max_level) < 0:
-            raise ValueError(f"Go2Clutter: init_max_level must be >= 0, got {options['init_max_level']}")
-        return options
-
-    def __init__(self, num_envs, seed=0, device="cpu", **options):
-        self.obstacle_yaw = np.zeros((num_envs, sum(count for _, count, *_ in GO2_CLUTTER)))
-        self.walked, self.asked = np.zeros(num_envs), np.zeros(num_envs)  # this episode's paths, m
-        super().__init__(num_envs, seed=seed, device=device, **options)
+    def setup(self, seed):
+        super().setup(seed)
+        self.obstacle_yaw = np.zeros((self.num_envs, len(self.obstacle_mocap)))
+        self.walked, self.asked = np.zeros(self.num_envs), np.zeros(self.num_envs)  # this episode's paths, m
         top = min(self.init_max_level, self.clutter_levels - 1)
-        self.level = np.random.default_rng(seed + 1).integers(0, top + 1, num_envs)
+        self.level = np.random.default_rng(seed + 1).integers(0, top + 1, self.num_envs)
 
     def _place(self, rows, cols, r_min):
         """Obstacles cols[i] of envs rows[i] at random in the ring r_min..clutter_radius around the robot."""
@@ -1802,8 +1593,5 @@ class Go2Clutter(Go2):
         return {"clutter_level": float(self.level.mean())} if self.clutter_levels > 1 else {}
 
 
+
 TASKS["Go2"], TASKS["Go2Stairs"], TASKS["Go2Clutter"] = Go2, Go2Stairs, Go2Clutter
-
-
-if __name__ == "__main__":  # last, so that every section's tasks are registered
-    main()

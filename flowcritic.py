@@ -16,10 +16,11 @@ Not included: the paper's Isaac Gym tasks (the MuJoCo tasks live in envs.py) and
 benchmark is results/bench.py.
 """
 import copy
+import fcntl
+import io
 import json
 import math
 import os
-import shutil
 import signal
 import sys
 import threading
@@ -716,10 +717,9 @@ def script_policy(actor, obs_norm):
 
 
 def export_policy(path, actor, obs_norm, metadata):
-    scripted = script_policy(actor, obs_norm)
-    tmp = f"{path}.tmp"
-    torch.jit.save(scripted, tmp, _extra_files={"metadata.json": json.dumps(metadata)})
-    os.replace(tmp, path)
+    buf = io.BytesIO()  # serialised in memory: a full disk is then an OSError here, not an abort inside torch
+    torch.jit.save(script_policy(actor, obs_norm), buf, _extra_files={"metadata.json": json.dumps(metadata)})
+    write_atomic(path, buf.getvalue())
 
 
 def load_policy(path):
@@ -735,14 +735,23 @@ CHECKPOINT_KEYS = {"actor", "critic", "obs_norm", "cobs_norm", "actor_opt", "cri
 RUN_FILES = ("checkpoint.pt", "policy.pt", "summary.json")
 
 
-def save_checkpoint(path, state):
-    tmp = f"{path}.tmp"
+def write_atomic(path, data):
+    """Write bytes through a temporary name unique to this process, then rename: a run killed or out of disk
+    mid-write leaves the previous file intact and no partial one."""
+    tmp = f"{path}.{os.getpid()}.tmp"
     try:
-        torch.save(state, tmp)
-        os.replace(tmp, path)  # atomic: a run killed mid-write leaves the previous checkpoint intact
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def save_checkpoint(path, state):
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    write_atomic(path, buf.getvalue())
 
 
 def load_checkpoint(path):
@@ -931,6 +940,11 @@ class Runner:
             env.load_curriculum_state(ckpt.get("env_curriculum", {}))  # e.g. Go2Stairs' terrain levels
 
         os.makedirs(self.run_dir, exist_ok=True)
+        self.lock = open(os.path.join(self.run_dir, ".lock"), "a")  # one process per run folder; the OS frees it
+        try:  # when the process ends, however it ends
+            fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ValueError(f"{self.run_dir} is in use by another running flowcritic.py; choose another --run-dir")
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(self.run_dir)
@@ -971,6 +985,8 @@ class Runner:
             self.eval_env.close()
         if kind is Diverged:
             raise Diverged(f"diverged at {error}; {kept}") from None
+        if kind is not None and issubclass(kind, OSError):  # e.g. a full disk: resume once there is room
+            raise OSError(f"{error}; {kept}") from None
 
     def begin_iteration(self):
         self.t_collect = time.time()
@@ -1057,8 +1073,8 @@ class Runner:
             for name in ("checkpoint", "policy"):
                 kept = os.path.join(self.run_dir, f"{name}_{self.iteration}.pt")
                 if not os.path.exists(kept):  # never overwritten
-                    shutil.copyfile(os.path.join(self.run_dir, f"{name}.pt"), f"{kept}.tmp")
-                    os.replace(f"{kept}.tmp", kept)
+                    with open(os.path.join(self.run_dir, f"{name}.pt"), "rb") as f:
+                        write_atomic(kept, f.read())
 
     def finish(self):
         """The run's summary (the paper's metric: the mean eval return over the last 10 % of training), written
@@ -1208,7 +1224,7 @@ def parse_args(argv):
 def main():
     try:
         summary = train(parse_args(sys.argv[1:]))
-    except (ValueError, Diverged) as e:  # bad input (before any work) or a diverged run: one line
+    except (ValueError, Diverged, OSError) as e:  # bad input (before any work), a diverged run, a full disk: one line
         sys.exit(f"error: {e}")
     print(json.dumps(summary))
     if "stopped_by" in summary:

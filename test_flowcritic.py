@@ -486,16 +486,18 @@ def test_resume_refuses_flags_that_change_the_run(tmp_path, flag):
 def test_bench_runs_on_a_task_whose_critic_sees_more_than_the_actor():
     # Go2's critic observation (privileged terms) is longer than the policy's: the sampled states
     # must all be critic observations (the first batch was once the policy's, a size mismatch).
-    p = _run("--bench", "--env", "Go2", "--num-envs", "4", "--num-steps", "4", "--num-minibatches", "1",
-             "--update-epochs", "1", "--actor-hidden", "16", "--critic-hidden", "16", "16", "--threads", "1")
+    p = _python("results/bench.py", "--env", "Go2", "--num-envs", "4", "--num-steps", "4", "--num-minibatches", "1",
+                "--update-epochs", "1", "--actor-hidden", "16", "--critic-hidden", "16", "16", "--threads", "1")
     assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
     assert "return sampling fp32: 20 states" in p.stdout and "flow / mse iteration time" in p.stdout, p.stdout
+    per_iter = [float(l.split()[1]) for l in p.stdout.splitlines() if l.startswith(("mse:", "flow:"))]
+    assert len(per_iter) == 2 and all(t > 0 for t in per_iter), p.stdout  # read back from the runs' own logs
 
 
 def test_bench_resume_refuses_a_checkpoint_without_a_flow_field(tmp_path):
     assert _run(*TINY, "--critic", "mse", "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
-    p = _run("--bench", "--resume", str(tmp_path / "checkpoint.pt"))
-    assert p.returncode != 0 and p.stderr.startswith("error: --bench --resume") and p.stdout == "", p.stderr
+    p = _python("results/bench.py", "--resume", str(tmp_path / "checkpoint.pt"))
+    assert p.returncode != 0 and p.stderr.startswith("error: --resume compares a trained flow field") and p.stdout == "", p.stderr
     assert len(p.stderr.splitlines()) == 1
 
 
@@ -1045,7 +1047,14 @@ BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
     ("Go2", 2, {"tracking_sigma": float("inf")}, "tracking_sigma must be a finite number > 0, got inf"),
     ("Go2", 2, {"foot_height_target": -0.1}, "foot_height_target must be a finite number > 0, got -0.1"),
     ("Go2", 2, {"gait_swing_hold": 1.0}, r"gait_swing_hold must be in \[0, 1\), got 1.0"),
-    ("Go2", 2, {"command_nonzero_prob": [1.0, 0.5, 1.5]}, r"command_nonzero_prob must be 3 probabilities in \[0, 1\]"),
+    ("Go2", 2, {"randomize_corner_prob": 1.5}, r"randomize_corner_prob must be in \[0, 1\], got 1.5"),
+    ("Go2", 2, {"history": 0}, "history must be >= 1, got 0"),
+    ("Go2", 2, {"command_nonzero_prob": [1.0, 1.0, 1.0]}, "unknown option command_nonzero_prob"),  # removed knobs
+    ("Go2", 2, {"randomize_ramp": 1000}, "unknown option randomize_ramp"),
+    ("Go2", 2, {"reward_scales": {"feet_height": -1.0}}, "reward_scales must be a dict of numbers with keys from"),
+    ("Go2", 2, {"reward_scales": {"feet_clearance": -1.0}}, "reward_scales must be a dict of numbers with keys from"),
+    ("Go2Clutter", 2, {"init_max_level": -1}, "init_max_level must be >= 0, got -1"),
+    ("Go2Clutter", 2, {"clutter_levels": 0}, "clutter_levels must be >= 1, got 0"),
     ("Go2Stairs", 2, {"init_max_level": 10}, r"init_max_level must be in \[0, 9\]"),
     ("Go2Stairs", 2, {"init_min_level": 4}, r"init_min_level must be in \[0, init_max_level\]"),
     ("Hopper", 2, {"healthy_z_range": [0.7]}, "healthy_z_range must be 2 numbers"),
@@ -1151,18 +1160,20 @@ def test_envs_gymnasium_fallback():
 
 
 def test_envs_bench_counts_its_steps_and_its_limit_runs_the_same_physics():
-    rows = _envs.bench("Hopper", 8, steps=4, gym_envs=2, threads=2, rounds=2)
+    _sys.path.insert(0, _os.path.join(ROOT, "results"))
+    import env_bench
+    rows = env_bench.bench("Hopper", 8, steps=4, gym_envs=2, threads=2, rounds=2)
     assert [(r["envs"], r["env_steps"]) for r in rows] == [(8, 32), (8, 32), (2, 8)]  # 4 batched steps of 8 envs
     # The rollout "limit" is only a limit if it runs the same physics: same states, step by step.
     env = _envs.make("Ant", 4, seed=0, num_threads=1)
     env.reset()
-    step, pool = _envs.rollout_limit(env, threads=2)
+    step, pool = env_bench.rollout_limit(env, threads=2)
     rng = np.random.default_rng(0)
     for _ in range(5):
         ctrl = rng.uniform(*env.model.actuator_ctrlrange.T, (4, env.model.nu))
         limit = step(ctrl).copy()
         env.physics_step(ctrl)
-        np.testing.assert_allclose(_envs.rollout_state(env), limit, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(env_bench.rollout_state(env), limit, rtol=0, atol=1e-12)
     pool.close()
 
 # ===================================================================== envs.py (Go2)
@@ -1376,33 +1387,6 @@ def test_go2_corner_draws_put_every_quantity_at_an_end_of_its_range():
         _go2_make("Go2", 2, randomize_corner_prob=1.5)
 
 
-def test_go2_randomize_ramp_widens_the_draws_from_the_model_values_and_resumes():
-    ranges, n = _genvs.GO2_RANDOMIZATION, 200
-    env = _go2_make("Go2", n, randomize=True, randomize_ramp=4 * n, frame_skip=1, push_interval_steps=1)
-    env.reset()  # no step taken yet: every draw is the model's own value, no push
-    assert env.randomize_scale == 0 and all(np.all(env.params[k] == env.nominal[k]) for k in ranges)
-    np.testing.assert_array_equal(env.dof_damping[:, 6], env.nominal["joint_damping"])  # and simulated so
-    env.step(torch.zeros(n, 12))
-    assert 0.2 < np.abs(env.qvel[:, :2]).max() <= 0.25  # the push after a quarter of the ramp: 0.25 of 1 m/s
-    env.step(torch.zeros(n, 12))  # 2n of the ramp's 4n steps: half way
-    assert env.randomize_scale == 0.5
-    env._reset_rows(np.arange(n))
-    for k, (low, high) in ranges.items():  # within half of the way from the model's value to each end, and spread
-        dev, half = env.params[k] - env.nominal[k], 0.5 * np.array([low - env.nominal[k], high - env.nominal[k]])
-        assert np.all((dev >= half[0] - 1e-12) & (dev <= half[1] + 1e-12)) and np.ptp(dev) > 0.3 * np.ptp(half), k
-    np.testing.assert_array_equal(env.dof_damping[:, 6], env.params["joint_damping"])
-    state = env.curriculum_state()  # a checkpoint keeps the ramp's clock
-    resumed = _go2_make("Go2", n, randomize=True, randomize_ramp=4 * n, frame_skip=1)
-    resumed.load_curriculum_state(state)
-    assert resumed.randomize_scale == 0.5
-    for _ in range(3):
-        env.step(torch.zeros(n, 12))
-    env._reset_rows(np.arange(n))  # past the ramp: the whole table, as without one
-    assert env.randomize_scale == 1 and all(np.ptp(env.params[k]) > 0.6 * (hi - lo) for k, (lo, hi) in ranges.items())
-    with pytest.raises(ValueError, match="randomize_ramp must be >= 0"):
-        _go2_make("Go2", 2, randomize_ramp=-1)
-
-
 def test_go2_history_frames_are_the_observations_the_policy_saw():
     import envs
     env = envs.make("Go2", num_envs=6, seed=0, history=3, max_episode_steps=4)  # noise on, resets at step 4
@@ -1507,60 +1491,6 @@ def test_go2_feet_air_time_pays_air_time_past_its_target_at_each_touchdown():
         _go2_make("Go2", 2, feet_air_time_target=0.0)
 
 
-def test_go2_feet_height_rewards_the_swing_peak_at_touchdown():
-    env = _go2_make("Go2", 8, randomize=True, reward_scales={"feet_height": -1.0}, foot_height_target=0.08)
-    env.reset()
-    peak = np.zeros((8, 4))
-    touchdowns, highest = 0, 0.0
-    for _ in range(60):
-        before = env.pre_step()
-        env.step(torch.randn(8, 12) * 0.5)
-        h, contact = env.foot_height, env.foot_contacts
-        at_touchdown = np.maximum(peak, h)
-        kept = env.ep_length > 0  # a row that started a new episode in this step reads its new state
-        np.testing.assert_allclose(env.swing_peak_at_touchdown[kept], at_touchdown[kept])
-        peak = at_touchdown * ~contact
-        peak[~kept] = 0.0
-        assert np.all(h[contact] < 0.01)  # a foot in contact is on the ground (its sphere's lowest point)
-        # the env's term is scale * (peak / target - 1)^2 over this step's touchdowns * dt
-        term = env.reward_terms(before, env.last_action)["feet_height"]
-        expect = -1.0 * _genvs.reward_feet_height(env.swing_peak_at_touchdown, env.first_contact, env.commands, 0.08)
-        np.testing.assert_allclose(term, expect * env.dt)
-        touchdowns, highest = touchdowns + env.first_contact.sum(), max(highest, at_touchdown.max())
-    assert touchdowns > 0 and highest > 0.01
-    first = np.array([[True, False, False, True]])
-    raw = _genvs.reward_feet_height(np.array([[0.04, 0.2, 0.0, 0.08]]), first, np.array([[0.5, 0, 0]]), 0.08)
-    np.testing.assert_allclose(raw, [(0.04 / 0.08 - 1) ** 2 + 0.0])
-    assert _genvs.reward_feet_height(np.ones((1, 4)), first, np.zeros((1, 3)), 0.08)[0] == 0  # standing
-
-
-def test_go2_feet_clearance_pays_the_swing_height_at_every_step():
-    env = _go2_make("Go2Stairs", 8, randomize=True, reward_scales={"feet_clearance": -2.0}, foot_height_target=0.12)
-    env.reset()
-    paid = 0.0
-    for _ in range(40):
-        before = env.pre_step()
-        pos0 = np.stack([env.sensor(f"{f}_foot_pos") for f in ("FL", "FR", "RL", "RR")], 1).copy()
-        env.step(torch.randn(8, 12) * 0.5)
-        pos1 = np.stack([env.sensor(f"{f}_foot_pos") for f in ("FL", "FR", "RL", "RR")], 1)
-        kept = env.ep_length > 0
-        term = env.reward_terms(before, env.last_action)["feet_clearance"]
-        for i in np.flatnonzero(kept):  # brute force: per foot |height above the step under it - target| sqrt(speed)
-            brute = 0.0
-            for f in range(4):
-                ground = env.terrain_height(pos1[i:i + 1, f, :2])[0]
-                speed = np.hypot(*(pos1[i, f, :2] - pos0[i, f, :2])) / env.dt
-                brute += abs(pos1[i, f, 2] - env.foot_radius - ground - 0.12) * np.sqrt(speed)
-            np.testing.assert_allclose(term[i], -2.0 * brute * env.dt, rtol=1e-9, atol=1e-12)
-        paid += term[kept].sum()
-    assert paid < 0
-    assert _genvs.reward_feet_clearance(np.full((1, 4), 0.03), np.zeros((1, 4, 2)), 0.12)[0] == 0  # feet at rest
-    env = _go2_make("Go2", 2)
-    assert env.pre_step()["foot_xy"] is None  # off by default: no lookups on the hot path
-    env.step(torch.zeros(2, 12))
-    assert np.all(env.reward_terms(env.pre_step(), env.last_action)["feet_clearance"] == 0)
-
-
 @pytest.mark.parametrize("hold", [0.0, 0.5])
 def test_go2_gait_clock_is_observed_and_scores_the_feet_against_its_trot(hold):
     f, apex = 2.5, 0.12
@@ -1584,6 +1514,10 @@ def test_go2_gait_clock_is_observed_and_scores_the_feet_against_its_trot(hold):
             np.testing.assert_allclose(obs[i, 45:47].numpy(), [np.sin(2 * np.pi * phase), np.cos(2 * np.pi * phase)],
                                        atol=1e-6)
             contact, height = env.foot_contacts[i], env.foot_height[i]
+            # a foot's height: its sphere's lowest point above the step under it; in contact, on the ground
+            feet = np.stack([env.sensor(f"{leg}_foot_pos")[i] for leg in _GO2_LEGS])
+            np.testing.assert_allclose(height, feet[:, 2] - env.foot_radius - env.terrain_height(feet[:, :2]))
+            assert np.all(height[contact] < 0.01)
             match, cost = 0.0, 0.0
             for foot, offset in enumerate((0.0, 0.5, 0.5, 0.0)):
                 p = (phase + offset) % 1
@@ -1608,24 +1542,6 @@ def test_go2_gait_clock_is_observed_and_scores_the_feet_against_its_trot(hold):
         _go2_make("Go2", 2, gait_frequency=-1.0)
 
 
-def test_go2_command_nonzero_prob_zeroes_each_axis_at_its_rate():
-    env = _go2_make("Go2", 4000, command_nonzero_prob=(0.9, 0.25, 0.5), zero_command_prob=0.0,
-                    command_range=(1.0, 1.0, 1.0))
-    env.reset()
-    c = env.commands
-    zero = c == 0
-    # Each axis keeps its draw at its own rate; where the other xy axis is >= 0.2 legged_gym's zeroing of
-    # tiny xy commands cannot act, so there the rates are exact.
-    assert abs(zero[:, 2].mean() - 0.5) < 0.03
-    assert abs(zero[np.abs(c[:, 1]) >= 0.2, 0].mean() - 0.1) < 0.03
-    assert abs(zero[np.abs(c[:, 0]) >= 0.2, 1].mean() - 0.75) < 0.03
-    assert (zero[:, 0] & ~zero[:, 1] & zero[:, 2]).mean() > 0.005  # pure sideways commands occur (~1 %)
-    # the default keeps every draw: no axis is zero unless the whole command or its xy part is
-    full = _go2_make("Go2", 4000, zero_command_prob=0.0)
-    full.reset()
-    assert (full.commands[:, 2] == 0).mean() == 0
-
-
 def test_go2_forward_commands_never_walk_backward():
     both = _go2_make("Go2", 2000, zero_command_prob=0.0)
     both.reset()
@@ -1634,6 +1550,7 @@ def test_go2_forward_commands_never_walk_backward():
     assert (both.commands[:, 0] < -0.2).mean() > 0.3  # off: ~40 % walk backward faster than 0.2
     assert (fwd.commands[:, 0] >= 0).all() and (fwd.commands[:, 0] > 0.5).mean() > 0.4  # on: the same draws, |vx|
     np.testing.assert_array_equal(np.abs(fwd.commands[:, 1:]), np.abs(both.commands[:, 1:]))
+    assert (both.commands[:, 2] != 0).all()  # each axis keeps its draw: only a whole or tiny xy command is zero
 
 
 def test_go2_heading_command_steers_to_the_drawn_heading():
@@ -1658,6 +1575,20 @@ def test_go2_heading_command_steers_to_the_drawn_heading():
     for _ in range(5):
         off.step(torch.randn(8, 12) * 0.3)
     np.testing.assert_array_equal(off.commands, drawn)
+
+
+def test_go2_curriculum_state_resumes_the_levels_and_ignores_other_keys():
+    env = _go2_make("Go2Stairs", 8, init_max_level=9)
+    state = env.curriculum_state()
+    assert list(state) == ["level"] and _go2_make("Go2", 2).curriculum_state() == {}
+    resumed = _go2_make("Go2Stairs", 8, init_max_level=0)
+    # an older checkpoint's keys (a randomisation ramp's env_steps) and a batch of another size are ignored
+    resumed.load_curriculum_state({**state, "env_steps": torch.tensor([123.0])})
+    np.testing.assert_array_equal(resumed.level, env.level)
+    other = _go2_make("Go2Stairs", 4, init_max_level=0)
+    other.load_curriculum_state(state)
+    assert not other.level.any()
+    _go2_make("Go2", 2).load_curriculum_state({"env_steps": torch.tensor([1.0])})
 
 
 def test_go2_stairs_builds_and_steps():
@@ -1776,6 +1707,8 @@ import go2_deploy
 
 _DROOT = _dpath.Path(__file__).resolve().parent
 _DEPLOY = str(_DROOT / "go2_deploy.py")
+_sys.path.insert(0, str(_DROOT / "results"))
+import go2_eval  # noqa: E402  (results/go2_eval.py, the evaluation harness around go2_deploy's loop)
 
 
 def _go2_task():
@@ -1975,20 +1908,56 @@ def _deploy_args(tmp_path, **kw):
     return go2_deploy.Args(policy=_untrained_policy(tmp_path / "policy.pt"), **kw)
 
 
+def _eval_args(tmp_path, **kw):
+    return go2_eval.Args(policy=_untrained_policy(tmp_path / "policy.pt"), **kw)
+
+
+def _strip_timing(result):
+    return {k: v for k, v in result.items() if not k.startswith("inference")}
+
+
+def test_eval_takes_every_deploy_flag_and_runs_the_same_loop(tmp_path, capsys):
+    """results/go2_eval.py: go2_deploy's flags with the same defaults, plus its own (which go2_deploy refuses in one
+    line that names the harness); with none of its own, a run prints what go2_deploy prints."""
+    deploy, harness = ([(f.name, f.default) for f in cls.__dataclass_fields__.values()]
+                       for cls in (go2_deploy.Args, go2_eval.Args))
+    assert harness[:len(deploy)] == deploy
+    assert sorted("--" + name.replace("_", "-") for name, _ in harness[len(deploy):]) == sorted(go2_deploy.EVAL_FLAGS)
+    for flag in go2_deploy.EVAL_FLAGS:
+        with pytest.raises(go2_deploy.DeployError, match=f"^{flag} is .*results/go2_eval.py"):
+            go2_deploy.parse_args([flag, "1"])
+        with pytest.raises(go2_deploy.DeployError, match=f"^{flag} is .*results/go2_eval.py"):
+            go2_deploy.parse_args([f"{flag}=1"])
+    with pytest.raises(go2_deploy.DeployError, match="Unrecognized options: --nope") as unknown:
+        go2_deploy.parse_args(["--nope"])
+    assert "go2_eval" not in str(unknown.value)  # a typo is a typo, not a harness flag
+    kw = dict(terrain="stairs", rise=0.12, seed=4, cmd=(0.4, 0.0, 0.2), duration=1.5, heading_hold=True,
+              clamp_targets=True, physics_hz=500)
+    policy = _untrained_policy(tmp_path / "policy.pt", out_gain=10.0)  # actions of ~0.1-1: it moves
+    runs = []
+    for module in (go2_deploy, go2_eval):
+        result = module.run(module.Args(policy=policy, **kw))
+        runs.append((_strip_timing(result), [line for line in capsys.readouterr().out.splitlines()
+                                              if not line.startswith(("policy inference", "simulated", "{"))]))
+    assert runs[0] == runs[1] and runs[0][0]["steps_climbed"] >= 0 and len(runs[0][1]) > 8
+
+
 def test_deploy_sensor_noise_is_the_training_envs_and_repeats_by_seed(tmp_path):
     for options in ({}, {"gait_frequency": 2.0}):  # the clock's columns are noise-free in both
         env = _genvs.make("Go2", num_envs=1, **options)
         meta = {**_go2_metadata(), **env.export_metadata()}
-        np.testing.assert_allclose(go2_deploy.sensor_noise_scale(meta), env.obs_noise, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(go2_eval.sensor_noise_scale(meta), env.obs_noise, rtol=0, atol=1e-12)
         env.close()
     policy = str(_DROOT / "assets/go2/policy.pt")  # a walking policy, so that the noise changes its path
-    run = lambda **kw: go2_deploy.run(go2_deploy.Args(policy=policy, cmd=(0.5, 0.0, 0.0), duration=2.0, **kw))
-    strip = lambda r: {k: v for k, v in r.items() if not k.startswith("inference")}
-    a, b, again = (strip(run(sensor_noise=True, seed=s)) for s in (1, 2, 1))
-    clean = strip(run())
+    run = lambda **kw: go2_eval.run(go2_eval.Args(policy=policy, cmd=(0.5, 0.0, 0.0), duration=2.0, **kw))
+    a, b, again = (_strip_timing(run(sensor_noise=True, seed=s)) for s in (1, 2, 1))
+    clean = _strip_timing(run())
     assert a == again and a != b and a != clean and clean["segments"] and not a["fell"]
+    assert clean == _strip_timing(go2_deploy.run(go2_deploy.Args(policy=policy, cmd=(0.5, 0.0, 0.0), duration=2.0)))
     with pytest.raises(go2_deploy.DeployError, match="--sensor-noise"):
-        go2_deploy.run(go2_deploy.Args(policy=policy, seed=3))  # flat and noise-free: a seed draws nothing
+        go2_eval.run(go2_eval.Args(policy=policy, seed=3))  # flat and noise-free: a seed draws nothing
+    with pytest.raises(go2_deploy.DeployError, match="flat ground has none"):
+        go2_deploy.run(go2_deploy.Args(policy=policy, seed=3))
 
 
 def test_deploy_terrains_build_and_step(tmp_path):
@@ -2034,12 +2003,12 @@ def test_deploy_stairs_fall_height_is_measured_from_the_lowest_tread_under_the_h
     np.testing.assert_allclose(heights, [(6, 1.0 - 5 * 0.15), (6, 1.0 - 5 * 0.15), (6, 1.0 - 6 * 0.15), (0, 1.0)])
 
 
-def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
+def test_eval_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
     base = go2_deploy.build_scene(_deploy_args(tmp_path), 0)[0]
     robot = go2_deploy.Go2(base, [23.7, 23.7, 35.55] * 4)
     assert len(robot.feet) == 4 and {base.geom(g).name for g in robot.feet} == {f"{l}_foot" for l in _GO2_LEGS}
     men = go2_deploy.build_scene(_deploy_args(tmp_path), 0)[0]
-    go2_deploy.apply_variant(men, robot, go2_deploy.VARIANTS["menagerie"])  # Menagerie go2.xml's values
+    go2_eval.apply_variant(men, robot, go2_eval.VARIANTS["menagerie"])  # Menagerie go2.xml's values
     assert (men.opt.cone, men.opt.impratio) == (_dmj.mjtCone.mjCONE_ELLIPTIC, 100)
     np.testing.assert_allclose(men.dof_damping[robot.dadr], 2.0)
     np.testing.assert_allclose(men.dof_frictionloss[robot.dadr], 0.2)
@@ -2048,7 +2017,7 @@ def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
     np.testing.assert_allclose(men.geom_solimp[robot.feet, :3], [_genvs.GO2_SOLIMP[1]] * 4)  # contact_softness 1
     # Every variant's parameters lie inside the training ranges, and every variant runs in the deploy loop.
     ranges = _genvs.GO2_RANDOMIZATION
-    for name, v in go2_deploy.VARIANTS.items():
+    for name, v in go2_eval.VARIANTS.items():
         for key, table in (("damping", "joint_damping"), ("frictionloss", "joint_friction"), ("armature", "armature"),
                            ("friction", "friction"), ("added_mass", "added_mass"), ("kp", "kp_factor"),
                            ("kd", "kd_factor"), ("strength", "motor_strength"), ("latency", "latency")):
@@ -2056,25 +2025,24 @@ def test_deploy_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
                 assert ranges[table][0] <= v[key] <= ranges[table][1], (name, key)
         assert all(abs(c) <= ranges["com_x"][1] for c in v.get("com", ()))
         assert 1 <= v.get("impratio", 10) <= 100
-    results = go2_deploy.run(_deploy_args(tmp_path, variants=True, duration=0.3))
-    assert [r["variant"] for r in results] == list(go2_deploy.VARIANTS) and all(r["sim_s"] > 0 for r in results)
+    results = go2_eval.run(_eval_args(tmp_path, variants=True, duration=0.3))
+    assert [r["variant"] for r in results] == list(go2_eval.VARIANTS) and all(r["sim_s"] > 0 for r in results)
     table = capsys.readouterr().out
-    assert all(name in table for name in go2_deploy.VARIANTS) and "falls" in table
+    assert all(name in table for name in go2_eval.VARIANTS) and "falls" in table
     # A variant written as JSON edits runs exactly as the same named entry does.
-    as_json = go2_deploy.run(_deploy_args(tmp_path, variant=_gjson.dumps(go2_deploy.VARIANTS["menagerie"]), duration=0.3))
-    named = go2_deploy.run(_deploy_args(tmp_path, variant="menagerie", duration=0.3))
-    strip = lambda r: {k: v for k, v in r.items() if not k.startswith("inference")}
-    assert strip(as_json) == strip(named) and as_json["segments"]
+    as_json = go2_eval.run(_eval_args(tmp_path, variant=_gjson.dumps(go2_eval.VARIANTS["menagerie"]), duration=0.3))
+    named = go2_eval.run(_eval_args(tmp_path, variant="menagerie", duration=0.3))
+    assert _strip_timing(as_json) == _strip_timing(named) and as_json["segments"]
 
 
-def test_deploy_counts_the_segments_tracked_within_the_bars():
+def test_eval_counts_the_segments_tracked_within_the_bars():
     seg = lambda cmd, err: {"cmd": cmd, "abs_err": err}  # noqa: E731
     script = [seg([0.5, 0, 0], [0.09, 0.5, 0.5]), seg([0, 0.4, 0], [0.5, 0.11, 0.5]), seg([0, 0, 0.8], [0.5, 0.5, 0.15]),
               seg([0, 0, 0], [0, 0, 0]), seg([0.5, 0.4, 0], [0, 0, 0])]  # stand and a mixed command: not counted
     walked = {"fell": False, "segments": script}
     fell_late = {"fell": True, "segments": script[:3]}  # fell in the third segment: none of its segments counts
-    assert go2_deploy.cells_within_bars([walked]) == (2, 3)  # vx 0.09 <= 0.1, vy 0.11 > 0.1, wz 0.15 <= 0.15
-    assert go2_deploy.cells_within_bars([walked, fell_late, {"fell": True, "segments": script[:1]}]) == (2, 9)
+    assert go2_eval.cells_within_bars([walked]) == (2, 3)  # vx 0.09 <= 0.1, vy 0.11 > 0.1, wz 0.15 <= 0.15
+    assert go2_eval.cells_within_bars([walked, fell_late, {"fell": True, "segments": script[:1]}]) == (2, 9)
 
 
 def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad_input():
@@ -2150,14 +2118,14 @@ def test_deploy_refuses_bad_mjcf(tmp_path):
     assert p.stderr.startswith("error: cannot load MJCF")
 
 
-def test_deploy_record_touches_nothing_without_a_renderer(tmp_path, monkeypatch):
+def test_eval_record_touches_nothing_without_a_renderer(tmp_path, monkeypatch):
     def no_opengl(*args, **kwargs):
         raise RuntimeError("no OpenGL context")
 
-    monkeypatch.setattr(go2_deploy.mujoco, "Renderer", no_opengl)
+    monkeypatch.setattr(go2_eval.mujoco, "Renderer", no_opengl)
     model = _dmj.MjModel.from_xml_path(str(_DROOT / "assets/go2/scene.xml"))
     with pytest.raises(go2_deploy.DeployError, match="needs an OpenGL backend"):
-        go2_deploy.open_recorder(model, str(tmp_path / "run.mp4"), fps=25)
+        go2_eval.open_recorder(model, str(tmp_path / "run.mp4"), fps=25)
     assert list(tmp_path.iterdir()) == []
     # The JSON summary stays JSON when the simulation diverged: NaN and inf become null.
     assert go2_deploy.json_safe({"vel": [float("nan"), 0.5], "p99": float("inf"), "fell": True}) == \
@@ -2237,11 +2205,11 @@ _GYM_ANT_XML = _gos.path.join(_envs.GYM_ASSETS, "ant.xml")
 # (program, argv): each must fail before any work. {tmp} is the run's own folder (its cwd, holding
 # existing.mp4 and toy.png from an "earlier run"), {inputs} a shared folder of bad input files.
 BAD_CLI = [
-    ("envs.py", ["--bench", "--num-envs", "0"]),
-    ("envs.py", ["--bench", "--env", "Pusher-v5"]),  # the benchmark needs a built-in task
-    ("envs.py", ["--bench", "--steps", "2", "--rounds", "3"]),
-    ("envs.py", ["--num-envs", "8"]),  # options without --bench, which is all the command runs
-    ("envs.py", ["--bench", "--threads", "two"]),
+    ("results/env_bench.py", ["--num-envs", "0"]),
+    ("results/env_bench.py", ["--env", "Pusher-v5"]),  # the benchmark needs a built-in task
+    ("results/env_bench.py", ["--steps", "2", "--rounds", "3"]),
+    ("results/env_bench.py", ["--bench", "--rounds", "0"]),  # envs.py's old --bench is accepted, and checked alike
+    ("results/env_bench.py", ["--threads", "two"]),
     ("go2_deploy.py", ["--duration", "nan"]),
     ("go2_deploy.py", ["--duration", "0.001"]),  # shorter than one 20 ms control period
     ("go2_deploy.py", ["--cmd", "0.5", "0", "inf"]),
@@ -2251,27 +2219,34 @@ BAD_CLI = [
     ("go2_deploy.py", ["--policy", "{inputs}/garbage.pt"]),
     ("go2_deploy.py", ["--policy", "{inputs}/ant.pt"]),  # ours, but for another task
     ("go2_deploy.py", ["--xml", _GYM_ANT_XML]),  # an MJCF that is not a Go2
-    ("go2_deploy.py", ["--record", "{tmp}/existing.mp4"]),  # never overwritten
-    ("go2_deploy.py", ["--record", "{tmp}/video.avi"]),
-    ("go2_deploy.py", ["--record", "{tmp}/no/such/folder/video.mp4"]),
     ("go2_deploy.py", ["--viewer"]),  # run without a display
     ("go2_deploy.py", ["--terrain", "mud"]),
     ("go2_deploy.py", ["--terrain", "stairs", "--rise", "0"]),
     ("go2_deploy.py", ["--rise", "nan"]),
-    ("go2_deploy.py", ["--terrain", "clutter", "--trials", "0"]),
-    ("go2_deploy.py", ["--trials", "2"]),  # flat ground: two identical runs
     ("go2_deploy.py", ["--rise", "0.15"]),  # not on stairs
     ("go2_deploy.py", ["--physics-hz", "1000000000"]),
     ("go2_deploy.py", ["--seed", "-1"]),
-    ("go2_deploy.py", ["--variant", "no_such_robot"]),
-    ("go2_deploy.py", ["--variants", "--variant", "menagerie"]),
-    ("go2_deploy.py", ["--variant", '{"dampng": 2.0}']),  # JSON edits: unknown key
-    ("go2_deploy.py", ["--variant", '{"com": [0.01, 0.02]}']),
-    ("go2_deploy.py", ["--variant", '{"foot": {"condim": "6"}}']),
-    ("go2_deploy.py", ["--variant", '{"foot": {"condim": 5}}']),  # not a MuJoCo contact dimension
-    ("go2_deploy.py", ["--variant", '{"foot": {"solref": [0.02, 1, 3]}}']),  # solref has 2 numbers
-    ("go2_deploy.py", ["--variant", '{"added_mass": -100}']),  # more than the base weighs
-    ("go2_deploy.py", ["--variants", "--record", "{tmp}/v.mp4"]),  # one run to film, not a table
+    ("go2_deploy.py", ["--seed", "3"]),  # flat ground: nothing to draw
+    ("go2_deploy.py", ["--variants"]),  # the harness's flags: results/go2_eval.py
+    ("go2_deploy.py", ["--terrain", "clutter", "--trials", "3"]),
+    ("go2_deploy.py", ["--sensor-noise"]),
+    ("go2_deploy.py", ["--record", "{tmp}/v.mp4"]),
+    ("results/go2_eval.py", ["--physics-hz", "333"]),  # go2_deploy's flags, checked as there
+    ("results/go2_eval.py", ["--viewer"]),
+    ("results/go2_eval.py", ["--record", "{tmp}/existing.mp4"]),  # never overwritten
+    ("results/go2_eval.py", ["--record", "{tmp}/video.avi"]),
+    ("results/go2_eval.py", ["--record", "{tmp}/no/such/folder/video.mp4"]),
+    ("results/go2_eval.py", ["--terrain", "clutter", "--trials", "0"]),
+    ("results/go2_eval.py", ["--trials", "2"]),  # flat ground: two identical runs
+    ("results/go2_eval.py", ["--variant", "no_such_robot"]),
+    ("results/go2_eval.py", ["--variants", "--variant", "menagerie"]),
+    ("results/go2_eval.py", ["--variant", '{"dampng": 2.0}']),  # JSON edits: unknown key
+    ("results/go2_eval.py", ["--variant", '{"com": [0.01, 0.02]}']),
+    ("results/go2_eval.py", ["--variant", '{"foot": {"condim": "6"}}']),
+    ("results/go2_eval.py", ["--variant", '{"foot": {"condim": 5}}']),  # not a MuJoCo contact dimension
+    ("results/go2_eval.py", ["--variant", '{"foot": {"solref": [0.02, 1, 3]}}']),  # solref has 2 numbers
+    ("results/go2_eval.py", ["--variant", '{"added_mass": -100}']),  # more than the base weighs
+    ("results/go2_eval.py", ["--variants", "--record", "{tmp}/v.mp4"]),  # one run to film, not a table
     ("toy.py", ["--seeds", "0"]),
     ("toy.py", ["--hidden"]),
     ("toy.py", ["--trunc-m", "10"]),
@@ -2389,8 +2364,8 @@ def test_bad_cli_input_is_refused(case, _bad_cli_runs):
 
 @pytest.mark.parametrize("program, argv", [
     ("flowcritic.py", ["--help"]), ("toy.py", ["--help"]), ("go2_deploy.py", ["--help"]),
-    ("envs.py", ["--bench", "--env", "Hopper", "--num-envs", "2", "--steps", "2", "--gym-envs", "1", "--rounds", "1",
-                 "--threads", "1"])])
+    ("results/env_bench.py", ["--bench", "--env", "Hopper", "--num-envs", "2", "--steps", "2", "--gym-envs", "1",
+                              "--rounds", "1", "--threads", "1"])])
 def test_output_into_a_closed_pipe_ends_without_a_traceback(program, argv):
     """`python X --help | head -1`: the reader gone before the output is written ends the program quietly
     (SIGPIPE, as Unix tools), not with a BrokenPipeError traceback."""

@@ -21,11 +21,12 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import envs  # noqa: E402
+from grid import OneLineParser  # noqa: E402  (one-line errors)
 import flowcritic as fc  # noqa: E402
 
 
 def main():
-    p = envs.OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ckpt", required=True, help="checkpoint.pt of a flow run on a built-in MuJoCo task")
     p.add_argument("--states", type=int, default=200, help="states to test")
     p.add_argument("--rollouts", type=int, default=32, help="Monte-Carlo rollouts per state")

@@ -38,6 +38,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import envs  # noqa: E402
+from grid import OneLineParser  # noqa: E402  (one-line errors)
 
 
 LOOKAHEAD, GAMMA = 500, 0.99
@@ -80,7 +81,7 @@ def objective(a, env, policy):
 
 
 def main():
-    p = envs.OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default=os.path.join(ROOT, "assets/go2/policy.pt"), help="exported Go2 policy")
     p.add_argument("--cmd", type=float, nargs=3, metavar=("VX", "VY", "WZ"),
                    help="the constant command the robots get, m/s, m/s, rad/s (default: 0 0.4 0)")
