@@ -8,8 +8,8 @@ control steps. Printed as one JSON line: the mean body-frame velocity (vx, vy, y
 envs after the first 2 s, the falls (episodes ended by termination) and the robots that fell at least
 once, vy and those robots for the envs below and above the median of --split (a GO2_RANDOMIZATION
 quantity, as drawn for the first episode), the task's reward per step with its terms, and the feet's
-mean swing peak at touchdown (m above the terrain under the foot, sampled at the control rate, as the
-feet_height reward term sees it) with the touchdowns per second and robot. A gap that is already here
+mean swing peak at touchdown (m above the terrain under the foot, sampled at the control rate) with the
+touchdowns per second and robot. A gap that is already here
 is a gap of training, not of transfer to another model.
 
 --shown-cmd shows the policy another command than the one the reward scores, e.g. 0 0 0 to see what

@@ -320,7 +320,7 @@ def report(out, readme):
 
 
 class OneLineParser(argparse.ArgumentParser):
-    def error(self, message):  # as envs.OneLineParser (not imported: --report needs neither torch nor mujoco)
+    def error(self, message):  # argparse would print its usage block too: bad input gets one line
         sys.exit(f"error: {message}")
 
 
