@@ -896,7 +896,10 @@ class Runner:
         self.ckpt_path = os.path.join(self.run_dir, "checkpoint.pt")
         self.batch_size = args.num_envs * args.num_steps
         self.num_iterations = args.total_timesteps // self.batch_size
-        self.finished = self.ckpt is not None and self.ckpt["iteration"] >= self.num_iterations
+        # Finished: every iteration ran and the run's files are all there (a full disk or a signal at the last
+        # iteration can leave the policy or the summary unwritten: a resume then writes them).
+        self.finished = self.ckpt is not None and self.ckpt["iteration"] >= self.num_iterations and all(
+            os.path.isfile(os.path.join(self.run_dir, f)) for f in RUN_FILES)
         if self.finished:  # nothing runs, so nothing is rewritten
             path = os.path.join(self.run_dir, "summary.json")
             if not quiet:
@@ -975,11 +978,14 @@ class Runner:
         return self
 
     def __exit__(self, kind, error, tb):
+        if kind is None and not self.stop and not os.path.isfile(os.path.join(self.run_dir, "policy.pt")):
+            self.save()  # a resumed run whose last export did not land
         for s, h in self.handlers.items():
             signal.signal(s, h)
         kept = f"the last good checkpoint is kept: {self.ckpt_path}" if os.path.isfile(self.ckpt_path) \
             else "no checkpoint was written"
         self.writer.close()
+        self.lock.close()  # frees the folder for this process too (a resume after an error kept in memory)
         self.env.close()
         if self.eval_env is not None:
             self.eval_env.close()

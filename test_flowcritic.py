@@ -1,24 +1,164 @@
 """Tests for FlowCritic: each equation against a brute-force version, env semantics against
-Gymnasium itself, the Go2 model and deploy loop, and end-to-end smoke runs.
+Gymnasium itself, the Go2 model and deploy loop, the toy and the results scripts, and bad input to every program.
 
 Run: python -m pytest -q test_flowcritic.py
 """
+import copy
+import csv
+import dataclasses
+import errno
+import fcntl
+import functools
+import importlib.util
+import json
+import math
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-# ===================================================================== flowcritic.py (core)
-import copy
-import functools
-import json as _json
-import os as _os
-import subprocess as _sp
-import sys as _sys
-
+import envs
 import flowcritic as fc
+import go2_deploy
+import toy
 
-ROOT = _os.path.dirname(_os.path.abspath(__file__))
+ROOT = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT / "results"))
+import distribution  # noqa: E402  (results/: the scripts import their helpers as siblings)
+import env_bench  # noqa: E402
+import go2_eval  # noqa: E402  (the evaluation harness around go2_deploy's loop)
+import grid  # noqa: E402
 
+DEPLOY = str(ROOT / "go2_deploy.py")
+GO2_DIR = ROOT / "assets" / "go2"
+GO2_LEGS = ("FL", "FR", "RL", "RR")
+
+# The one tiny flowcritic.py configuration: 4 iterations of 4 x 32 Hopper steps in 512, two minibatches, one epoch,
+# no evaluation. A test that needs another size or an evaluation passes it. bf16 off, not auto: a timing check must
+# not decide between two runs compared bit for bit. In-process runs (tiny_args) start from Args' own defaults (the
+# paper's learning rate 5e-4, no annealing, gradient clip 1.0), command-line runs (tiny_cli) from the cpu preset's
+# (3e-4, annealed, 0.5): the fields TINY does not name in which the two differ.
+TINY = dict(env="Hopper", num_envs=4, num_steps=32, num_minibatches=2, update_epochs=1, actor_hidden=(16, 16),
+            critic_hidden=(16, 16), total_timesteps=512, eval_every=0, eval_episodes=2, threads=1, bf16="off")
+
+
+def tiny_cli(**kw):
+    """TINY (with kw's changes) as flowcritic.py flags; a value None leaves its flag out."""
+    argv = []
+    for k, v in {**TINY, **kw}.items():
+        if v is not None:
+            argv += [f"--{k.replace('_', '-')}", *(map(str, v) if isinstance(v, tuple) else [str(v)])]
+    return argv
+
+
+def tiny_args(run_dir, **kw):
+    """TINY (with kw's changes) as the Args of an in-process fc.train()."""
+    return fc.Args(**{**TINY, "run_dir": str(run_dir), **kw})
+
+
+# Programs run as `python program argv...` would, each in a child forked from one process that has already
+# imported their slow modules: a short run is mostly the program's start (importing torch takes 2-6 s of a
+# core). The child runs the file as __main__ in its own folder, environment and argv, with its stdout and
+# stderr (file descriptors: C-level writes count too) in files, and exits with the interpreter's code
+# (SystemExit's, or 1 after a traceback) once the atexit handlers have run, skipping only the interpreter's
+# teardown of its modules (~1 s with torch loaded); SIGALRM kills it past its timeout.
+# Input: one line per batch, a JSON list of [program, argv, cwd, env, stdout file, stderr file, timeout s];
+# output: one line, their exit codes. A batch runs as many at once as there are cores. No torch op runs
+# before the fork, so each child starts its own threads.
+_FORKED_MAIN = r"""
+import atexit, json, os, runpy, signal, sys, traceback
+import gymnasium, mujoco, numpy, torch
+
+def child(program, argv, cwd, env, out, err, timeout):
+    os.chdir(cwd)
+    os.environ.clear()
+    os.environ.update(env)
+    os.dup2(os.open(os.devnull, os.O_RDONLY), 0)  # not this process's input, the list of cases
+    for fd, path in ((1, out), (2, err)):
+        os.dup2(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
+    sys.argv, sys.path[0] = [program, *argv], os.path.dirname(program)
+    signal.alarm(timeout)
+    try:
+        runpy.run_path(program, run_name="__main__")
+        code = 0
+    except SystemExit as e:  # as the interpreter: None is 0, an int itself, anything else printed and 1
+        code = e.code
+        if not (code is None or isinstance(code, int)):
+            print(code, file=sys.stderr)
+            code = 1
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    atexit._run_exitfuncs()
+    sys.stdout.flush(), sys.stderr.flush()
+    os._exit(code or 0)
+
+running = {}
+def reap(codes):
+    pid, status = os.wait()
+    codes[running.pop(pid)] = os.waitstatus_to_exitcode(status)
+
+for line in sys.stdin:
+    cases, codes = json.loads(line), {}
+    for i, case in enumerate(cases):
+        if len(running) >= (os.cpu_count() or 1):
+            reap(codes)
+        pid = os.fork()
+        if not pid:
+            child(*case)
+        running[pid] = i
+    while running:
+        reap(codes)
+    print(json.dumps([codes[i] for i in range(len(cases))]), flush=True)
+"""
+
+
+@functools.cache
+def _forked_main():
+    return subprocess.Popen([sys.executable, "-c", _FORKED_MAIN], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True)
+
+
+def _run_forked(cases, timeout=300):
+    """[(program, argv, cwd, env)] -> [CompletedProcess], run at once by _FORKED_MAIN's process."""
+    server = _forked_main()
+    with tempfile.TemporaryDirectory() as logs:
+        io = [(os.path.join(logs, f"{i}.out"), os.path.join(logs, f"{i}.err")) for i in range(len(cases))]
+        server.stdin.write(json.dumps([[str(prog), list(argv), str(cwd), dict(env), out, err, timeout]
+                                        for (prog, argv, cwd, env), (out, err) in zip(cases, io)]) + "\n")
+        server.stdin.flush()
+        codes = json.loads(server.stdout.readline())
+        return [subprocess.CompletedProcess([prog, *argv], code, open(out).read(), open(err).read())
+                for (prog, argv, _, _), code, (out, err) in zip(cases, codes, io)]
+
+
+def _python(program, *argv, cwd=ROOT, env=None, timeout=300):
+    """`python program argv...` in cwd, by _run_forked."""
+    return _run_forked([(program, argv, cwd, os.environ if env is None else env)], timeout)[0]
+
+
+def _run(*argv, timeout=300):
+    return _python(str(ROOT / "flowcritic.py"), *argv, timeout=timeout)
+
+
+def _files(folder):
+    """{name: bytes} of a folder's files, to check that nothing changed."""
+    return {f: open(os.path.join(folder, f), "rb").read() for f in sorted(os.listdir(folder))}
+
+
+# ===================================================================== flowcritic.py
+
+# ---------------------------------------------------------------- equations against brute force
 
 def _field(obs_dim=3, hidden=(32, 32), seed=0):
     torch.manual_seed(seed)
@@ -47,8 +187,6 @@ def test_sample_returns_matches_explicit_euler_loop():
 
 
 def test_fused_bf16_sampling_path_equals_plain_bf16_path():
-    import copy
-
     f = copy.deepcopy(_field(7, (64, 64, 64))).to(torch.bfloat16)
     obs, eps = torch.randn(300, 7), torch.randn(300, 10)
     with torch.inference_mode():
@@ -221,8 +359,6 @@ def test_flow_field_fits_bimodal_return_distribution_better_than_gaussian():
     assert w1_flow < 0.35, w1_flow
     assert w1_flow < 0.4 * w1_gauss, (w1_flow, w1_gauss)
     # bf16 sampling keeps V_trunc and CoV close to fp32 on this trained field
-    import copy
-
     with torch.no_grad():
         obs, eps = torch.ones(64, 1), torch.randn(64, 10)
         z32 = fc.sample_returns(f, obs, eps)
@@ -236,443 +372,63 @@ def test_flow_field_fits_bimodal_return_distribution_better_than_gaussian():
     assert (z32.std(-1) - z16.std(-1)).abs().mean() < tol
 
 
-# Programs run as `python program argv...` would, each in a child forked from one process that has already
-# imported their slow modules: a short run is mostly the program's start (importing torch takes 2-6 s of a
-# core). The child runs the file as __main__ in its own folder, environment and argv, with its stdout and
-# stderr (file descriptors: C-level writes count too) in files, and exits with the interpreter's code
-# (SystemExit's, or 1 after a traceback) once the atexit handlers have run, skipping only the interpreter's
-# teardown of its modules (~1 s with torch loaded); SIGALRM kills it past its timeout.
-# Input: one line per batch, a JSON list of [program, argv, cwd, env, stdout file, stderr file, timeout s];
-# output: one line, their exit codes. A batch runs as many at once as there are cores. No torch op runs
-# before the fork, so each child starts its own threads.
-_FORKED_MAIN = r"""
-import atexit, json, os, runpy, signal, sys, traceback
-import gymnasium, mujoco, numpy, torch
+# ---------------------------------------------------------------- critics
 
-def child(program, argv, cwd, env, out, err, timeout):
-    os.chdir(cwd)
-    os.environ.clear()
-    os.environ.update(env)
-    os.dup2(os.open(os.devnull, os.O_RDONLY), 0)  # not this process's input, the list of cases
-    for fd, path in ((1, out), (2, err)):
-        os.dup2(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
-    sys.argv, sys.path[0] = [program, *argv], os.path.dirname(program)
-    signal.alarm(timeout)
-    try:
-        runpy.run_path(program, run_name="__main__")
-        code = 0
-    except SystemExit as e:  # as the interpreter: None is 0, an int itself, anything else printed and 1
-        code = e.code
-        if not (code is None or isinstance(code, int)):
-            print(code, file=sys.stderr)
-            code = 1
-    except BaseException:
-        traceback.print_exc()
-        code = 1
-    atexit._run_exitfuncs()
-    sys.stdout.flush(), sys.stderr.flush()
-    os._exit(code or 0)
-
-running = {}
-def reap(codes):
-    pid, status = os.wait()
-    codes[running.pop(pid)] = os.waitstatus_to_exitcode(status)
-
-for line in sys.stdin:
-    cases, codes = json.loads(line), {}
-    for i, case in enumerate(cases):
-        if len(running) >= (os.cpu_count() or 1):
-            reap(codes)
-        pid = os.fork()
-        if not pid:
-            child(*case)
-        running[pid] = i
-    while running:
-        reap(codes)
-    print(json.dumps([codes[i] for i in range(len(cases))]), flush=True)
-"""
+def test_flow_critic_evaluate_and_loss_wiring():
+    args = dataclasses.replace(fc.Args(), critic_hidden=(16, 16), n_samples=6, trunc_m=2, bf16="off")
+    critic, obs = fc.FlowCritic(3, args), torch.randn(5, 3)
+    torch.manual_seed(0)
+    v, boot, kappa = critic.evaluate(obs)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        z = fc.sample_returns(critic.field, obs, torch.randn(5, 6), args.ode_steps)
+    torch.testing.assert_close(boot, z[:, :1])  # the target's single sample is one of the n (Eq. 14-15)
+    torch.testing.assert_close(v, torch.tensor([sorted(row)[:4] for row in z.tolist()]).mean(-1))
+    torch.testing.assert_close(kappa, z.std(-1, unbiased=False) / z.mean(-1).abs())
+    # the clipped loss compares against the field as it was at begin_update (Eq. 18-20)
+    critic.begin_update()
+    old = copy.deepcopy(critic.field)
+    with torch.no_grad():
+        critic.field.net[-1].bias += 1.0  # moves every velocity by 1 > delta
+    target = torch.randn(5, 1)
+    for vclip in (True, False):
+        critic.args = dataclasses.replace(args, vclip=vclip)
+        torch.manual_seed(1)
+        got = critic.loss(obs, target)
+        torch.manual_seed(1)
+        eps, t = torch.randn(5), torch.rand(5)
+        o, u = fc.flow_path(eps, target[:, 0], t)
+        v_new, v_old = critic.field(obs, o, t), old(obs, o, t)
+        want = torch.max((v_new - u) ** 2, (v_old + (v_new - v_old).clamp(-0.2, 0.2) - u) ** 2) if vclip else (v_new - u) ** 2
+        torch.testing.assert_close(got, want.mean())
 
 
-@functools.cache
-def _forked_main():
-    return _sp.Popen([_sys.executable, "-c", _FORKED_MAIN], stdin=_sp.PIPE, stdout=_sp.PIPE, text=True)
-
-
-def _run_forked(cases, timeout=300):
-    """[(program, argv, cwd, env)] -> [CompletedProcess], run at once by _FORKED_MAIN's process."""
-    import tempfile
-
-    server = _forked_main()
-    with tempfile.TemporaryDirectory() as logs:
-        io = [(_os.path.join(logs, f"{i}.out"), _os.path.join(logs, f"{i}.err")) for i in range(len(cases))]
-        server.stdin.write(_json.dumps([[str(prog), list(argv), str(cwd), dict(env), out, err, timeout]
-                                        for (prog, argv, cwd, env), (out, err) in zip(cases, io)]) + "\n")
-        server.stdin.flush()
-        codes = _json.loads(server.stdout.readline())
-        return [_sp.CompletedProcess([prog, *argv], code, open(out).read(), open(err).read())
-                for (prog, argv, _, _), code, (out, err) in zip(cases, codes, io)]
-
-
-def _python(program, *argv, cwd=ROOT, env=None, timeout=300):
-    """`python program argv...` in cwd, by _run_forked."""
-    return _run_forked([(program, argv, cwd, _os.environ if env is None else env)], timeout)[0]
-
-
-def _run(*argv, timeout=300):
-    return _python(_os.path.join(ROOT, "flowcritic.py"), *argv, timeout=timeout)
-
-
-def test_corrupt_resume_file_is_refused(tmp_path):
-    bad = tmp_path / "bad.pt"
-    bad.write_bytes(b"not a checkpoint")
-    p = _run("--resume", str(bad), timeout=60)
-    assert p.returncode != 0 and "Traceback" not in p.stderr
-    assert "is not a checkpoint written by flowcritic.py" in p.stderr
-
-
-SMALL = ["--num-envs", "16", "--num-steps", "8", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32",
-         "--checkpoint-every", "2", "--threads", "1"]
+def test_ensemble_min_mean_and_quantile_columns():
+    args = dataclasses.replace(fc.Args(), critic_hidden=(8,))
+    obs = torch.randn(6, 4)
+    for reduce in ("mean", "min"):
+        c = fc.EnsembleCritic(4, args, k=3, reduce=reduce)
+        v, boot, kappa = c.evaluate(obs)
+        with torch.no_grad():
+            each = torch.cat([net(obs) for net in c.nets], -1)
+        torch.testing.assert_close(v, each.mean(-1) if reduce == "mean" else each.min(-1).values)
+        assert kappa is None and boot.shape == (6, 1)
+        target = torch.randn(6, 1)
+        torch.testing.assert_close(c.loss(obs, target), ((each - target) ** 2).mean())
+    q = fc.QuantileCritic(4, dataclasses.replace(args, n_quantiles=7))
+    v, boot, _ = q.evaluate(obs)
+    assert boot.shape == (6, 7)
+    torch.testing.assert_close(v, boot.mean(-1))  # each quantile column gets its own lambda-return target
 
 
 @pytest.mark.parametrize("critic", ["flow", "mse", "avc", "cve", "qd"])
 def test_every_critic_runs_end_to_end(critic, tmp_path):
-    p = _run("--env", "Hopper", "--critic", critic, "--total-timesteps", "512", *SMALL, "--run-dir", str(tmp_path))
+    p = _run(*tiny_cli(critic=critic, eval_every=512, run_dir=tmp_path))  # evaluated at its start and its end
     assert p.returncode == 0, p.stderr[-2000:]
-    summary = _json.loads(p.stdout.strip().splitlines()[-1])
+    summary = json.loads(p.stdout.strip().splitlines()[-1])
     assert summary["critic"] == critic and summary["global_step"] == 512
-    assert _json.load(open(tmp_path / "summary.json")) == summary
+    assert json.load(open(tmp_path / "summary.json")) == summary
     assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "policy.pt").exists()
-
-
-def test_flowcritic_improves_return_on_hopper(tmp_path):
-    # ~30 s: 41k steps of Hopper at the cpu preset. The untrained mean action falls within ~130 reward
-    # (evaluation) and training episodes of the random policy end at ~20.
-    p = _run("--env", "Hopper", "--total-timesteps", "40960", "--eval-every", "20480", "--threads", "1",
-             "--run-dir", str(tmp_path))
-    assert p.returncode == 0, p.stderr[-2000:]
-    lines = p.stdout.strip().splitlines()
-    early = np.nanmean([float(l.split(" return ")[1].split()[0]) for l in lines[:8]
-                        if " return " in l and " return - " not in l])
-    summary = _json.loads(lines[-1])
-    assert summary["episodic_return"] > 2 * early, (early, summary)
-    (s0, first), (s1, final) = summary["eval_curve"][0], summary["eval_curve"][-1]
-    assert (s0, s1) == (0, 40960) and final > 1.5 * first, summary["eval_curve"]
-
-
-def test_resume_continues_and_export_matches_actor(tmp_path):
-    p = _run("--env", "Hopper", "--total-timesteps", "256", *SMALL, "--run-dir", str(tmp_path))
-    assert p.returncode == 0, p.stderr[-2000:]
-    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "512")
-    assert p.returncode == 0, p.stderr[-2000:]
-    assert _json.loads(p.stdout.strip().splitlines()[-1])["global_step"] == 512
-    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
-    assert ckpt["global_step"] == 512
-    meta = _assert_policy_is_the_checkpoints_actor(tmp_path / "policy.pt", ckpt, (32, 32))
-    assert meta["format"] == "flowcritic-policy/1" and meta["obs_dim"] == 11 and meta["act_dim"] == 3
-
-
-def _assert_policy_is_the_checkpoints_actor(path, ckpt, hidden):
-    """An exported Hopper policy (11 observations, 3 actions) computes the checkpoint's actor mean; its metadata."""
-    policy, meta = fc.load_policy(str(path))
-    actor, norm = fc.Actor(11, 3, hidden), fc.Normalizer(11)
-    actor.load_state_dict(ckpt["actor"])
-    norm.load_state_dict(ckpt["obs_norm"])
-    obs = torch.randn(4, 11) * 3
-    with torch.no_grad():
-        torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
-    return meta
-
-
-def test_export_survives_an_edit_of_flowcritic_py_under_a_running_training(tmp_path):
-    # TorchScript reads a class's source from the file at its first compile (without the early compile, lines added
-    # above the class after the import make the export fail); a training compiles the export at its start
-    import importlib.util
-
-    src = open(_os.path.join(ROOT, "flowcritic.py")).read()
-    path = tmp_path / "flowcritic_copy.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    actor, norm = mod.Actor(11, 3, (16, 16)), mod.Normalizer(11)
-    mod.script_policy(actor, norm)  # as a run does at its start
-    path.write_text("# an edit\n# of the file\n" + src)
-    mod.export_policy(str(tmp_path / "p.pt"), actor, norm, {"format": "flowcritic-policy/1"})
-    policy, _ = fc.load_policy(str(tmp_path / "p.pt"))
-    obs = torch.randn(4, 11)
-    with torch.no_grad():
-        torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
-
-
-# ---------------------------------------------------------------- runs, resume, signals, divergence
-
-TINY = ["--env", "Hopper", "--num-envs", "4", "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1",
-        "--actor-hidden", "16", "16", "--critic-hidden", "16", "16", "--eval-every", "128", "--eval-episodes", "2",
-        "--threads", "1"]
-
-
-def _files(folder):
-    """{name: bytes} of a folder's files, to check that nothing changed."""
-    return {f: open(_os.path.join(folder, f), "rb").read() for f in sorted(_os.listdir(folder))}
-
-
-def test_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path):
-    assert _run(*TINY, "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
-    before = _files(tmp_path)
-    p = _run(*TINY, "--total-timesteps", "128", "--run-dir", str(tmp_path), "--seed", "2")
-    assert p.returncode != 0 and len(p.stderr.strip().splitlines()) == 1, p.stderr
-    assert "already holds a run" in p.stderr and "--resume" in p.stderr
-    assert _files(tmp_path) == before
-    dead = tmp_path / "dead"  # a run stopped before its first checkpoint: only its TensorBoard log
-    dead.mkdir()
-    (dead / "events.out.tfevents.1.vm.1.0").write_bytes(b"a log")
-    p = _run(*TINY, "--total-timesteps", "128", "--run-dir", str(dead))
-    assert p.returncode != 0 and p.stderr.startswith("error: ") and "left no checkpoint.pt" in p.stderr, p.stderr
-    assert _files(dead) == {"events.out.tfevents.1.vm.1.0": b"a log"}
-
-
-def test_resume_continues_in_the_checkpoints_own_folder(tmp_path):
-    a, b = tmp_path / "a", tmp_path / "b"
-    assert _run(*TINY, "--total-timesteps", "128", "--run-dir", str(a)).returncode == 0
-    before = _files(a)
-    b.mkdir()
-    (b / "checkpoint.pt").write_bytes((a / "checkpoint.pt").read_bytes())
-    # a copied checkpoint continues where it now lies; the other spelling of the flag counts too
-    p = _run("--resume", str(b / "checkpoint.pt"), "--total_timesteps", "256", "--checkpoint-every", "1")
-    assert p.returncode == 0, p.stderr[-2000:]
-    assert _files(a) == before
-    summary = _json.load(open(b / "summary.json"))
-    assert summary["global_step"] == 256 and summary["run_dir"] == str(b)
-    assert [s for s, _ in summary["eval_curve"]] == [0, 128, 256]  # the first run's evaluations are kept
-    assert torch.load(b / "checkpoint.pt", weights_only=True)["global_step"] == 256
-
-
-def test_keep_every_keeps_numbered_snapshots_that_resume_only_in_a_new_folder(tmp_path):
-    a, b = tmp_path / "a", tmp_path / "b"
-    # 4 iterations of 128 steps; checkpoints every 3, kept every 2: checkpoint.pt at 3 and 4, kept at 2 and 4
-    p = _run(*TINY, "--total-timesteps", "512", "--checkpoint-every", "3", "--keep-every", "2", "--run-dir", str(a))
-    assert p.returncode == 0, p.stderr[-2000:]
-    assert sorted(f for f in _os.listdir(a) if f.endswith(".pt")) == [
-        "checkpoint.pt", "checkpoint_2.pt", "checkpoint_4.pt", "policy.pt", "policy_2.pt", "policy_4.pt"]
-    kept = torch.load(a / "checkpoint_2.pt", weights_only=True)
-    assert (kept["iteration"], kept["global_step"]) == (2, 256)
-    assert (a / "checkpoint_4.pt").read_bytes() == (a / "checkpoint.pt").read_bytes()
-    assert _assert_policy_is_the_checkpoints_actor(a / "policy_2.pt", kept, (16, 16))["global_step"] == 256
-    # continued in its own folder it would overwrite the run's later checkpoint.pt: refused, nothing written
-    before = _files(a)
-    p = _run("--resume", str(a / "checkpoint_2.pt"), "--total-timesteps", "768")
-    assert p.returncode != 0 and len(p.stderr.strip().splitlines()) == 1 and "--run-dir" in p.stderr, p.stderr
-    assert _files(a) == before
-    # in a new folder it continues from iteration 2, keeping on the run's own --keep-every
-    p = _run("--resume", str(a / "checkpoint_2.pt"), "--total-timesteps", "768", "--run-dir", str(b))
-    assert p.returncode == 0, p.stderr[-2000:]
-    assert _files(a) == before
-    assert sorted(f for f in _os.listdir(b) if f.startswith("checkpoint")) == [
-        "checkpoint.pt", "checkpoint_4.pt", "checkpoint_6.pt"]
-    assert torch.load(b / "checkpoint.pt", weights_only=True)["global_step"] == 768
-
-
-@pytest.mark.parametrize("flag", [["--learning-rate", "1e-3"], ["--env", "Walker2d"], ["--critic", "mse"],
-                                  ["--num-envs", "8"], ["--preset", "paper"], ["--no-vclip"]])
-def test_resume_refuses_flags_that_change_the_run(tmp_path, flag):
-    assert _run(*TINY, "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
-    before = _files(tmp_path)
-    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "256", *flag)
-    assert p.returncode != 0 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
-    assert "start a new run" in p.stderr
-    assert _files(tmp_path) == before
-
-
-def test_bench_runs_on_a_task_whose_critic_sees_more_than_the_actor():
-    # Go2's critic observation (privileged terms) is longer than the policy's: the sampled states
-    # must all be critic observations (the first batch was once the policy's, a size mismatch).
-    p = _python("results/bench.py", "--env", "Go2", "--num-envs", "4", "--num-steps", "4", "--num-minibatches", "1",
-                "--update-epochs", "1", "--actor-hidden", "16", "--critic-hidden", "16", "16", "--threads", "1")
-    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
-    assert "return sampling fp32: 20 states" in p.stdout and "flow / mse iteration time" in p.stdout, p.stdout
-    per_iter = [float(l.split()[1]) for l in p.stdout.splitlines() if l.startswith(("mse:", "flow:"))]
-    assert len(per_iter) == 2 and all(t > 0 for t in per_iter), p.stdout  # read back from the runs' own logs
-
-
-def test_bench_resume_refuses_a_checkpoint_without_a_flow_field(tmp_path):
-    assert _run(*TINY, "--critic", "mse", "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
-    p = _python("results/bench.py", "--resume", str(tmp_path / "checkpoint.pt"))
-    assert p.returncode != 0 and p.stderr.startswith("error: --resume compares a trained flow field") and p.stdout == "", p.stderr
-    assert len(p.stderr.splitlines()) == 1
-
-
-@pytest.mark.parametrize("argv", [["--preset", "paper"], ["--preset=paper"], ["--preset", "cpu", "--preset=paper"]])
-def test_preset_is_read_in_either_spelling(argv):
-    args, table1 = fc.parse_args([*argv, "--env", "Hopper"]), fc.Args()  # the paper preset is Args' defaults
-    assert args.preset == "paper" and all(getattr(args, k) == getattr(table1, k) for k in fc.PRESETS["cpu"])
-    assert fc.parse_args(["--preset=paper", "--num-envs", "8"]).num_envs == 8  # explicit flags still win
-
-
-def test_resume_keeps_the_curriculum_levels(tmp_path):
-    go2 = ["--env", "Go2Clutter", "--env-kwargs", '{"clutter_levels": 10}', "--num-envs", "4", "--num-steps", "8",
-           "--num-minibatches", "2", "--update-epochs", "1", "--actor-hidden", "16", "--critic-hidden", "16",
-           "--eval-every", "0", "--threads", "1", "--run-dir", str(tmp_path)]
-    assert _run(*go2, "--total-timesteps", "32").returncode == 0
-    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
-    assert ckpt["env_curriculum"]["level"].tolist() and ckpt["env_curriculum"]["level"].max() <= 3  # init levels
-    ckpt["env_curriculum"]["level"][:] = 9
-    torch.save(ckpt, tmp_path / "checkpoint.pt")
-    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "64")
-    assert p.returncode == 0, p.stderr[-2000:]
-    levels = [float(l.split("clutter_level ")[1].split()[0]) for l in p.stdout.splitlines() if l.startswith("iter")]
-    assert levels and levels[0] > 8  # where the run left off (a fall moves one env down one level)
-
-
-def test_resuming_a_finished_run_rewrites_nothing(tmp_path):
-    assert _run(*TINY, "--total-timesteps", "128", "--run-dir", str(tmp_path)).returncode == 0
-    before = _files(tmp_path)
-    p = _run("--resume", str(tmp_path / "checkpoint.pt"))
-    assert p.returncode == 0 and "nothing to do" in p.stdout, p.stderr
-    assert _files(tmp_path) == before
-
-
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
-def test_signal_writes_a_checkpoint_and_exits_cleanly(tmp_path, sig):
-    import signal
-
-    p = _sp.Popen([_sys.executable, _os.path.join(ROOT, "flowcritic.py"), *TINY, "--total-timesteps", "10000000",
-                   "--checkpoint-every", "100000", "--run-dir", str(tmp_path)], stdout=_sp.PIPE, stderr=_sp.PIPE,
-                  text=True, cwd=ROOT)
-    while not p.stdout.readline().startswith("iter 2/"):
-        assert p.poll() is None, p.stderr.read()
-    p.send_signal(getattr(signal, sig))
-    out, err = p.communicate(timeout=60)
-    assert p.returncode == 128 + getattr(signal, sig), err
-    assert "Traceback" not in err and "resume with" in out
-    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
-    assert ckpt["global_step"] >= 256 and not (tmp_path / "checkpoint.pt.tmp").exists()
-    assert not (tmp_path / "summary.json").exists()  # a stopped run is not a finished one
-    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", str(ckpt["global_step"] + 128))
-    assert p.returncode == 0 and _json.loads(p.stdout.splitlines()[-1])["global_step"] == ckpt["global_step"] + 128
-
-
-def _tiny_args(tmp_path, **kw):
-    from dataclasses import replace
-
-    args = fc.Args(env="Hopper", num_envs=4, num_steps=32, num_minibatches=2, update_epochs=1, actor_hidden=(16, 16),
-                   critic_hidden=(16, 16), total_timesteps=512, eval_every=0, threads=1, run_dir=str(tmp_path),
-                   bf16="off")  # not auto: a timing check must not decide between two runs compared bit for bit
-    return replace(args, **kw)
-
-
-def test_critic_warmup_keeps_the_actor_while_the_critic_learns(tmp_path):
-    runs = {"w1": dict(critic_warmup=1, total_timesteps=128), "w2": dict(critic_warmup=2, total_timesteps=256),
-            "w0": dict(critic_warmup=0, total_timesteps=256)}
-    ck = {}
-    for name, kw in runs.items():
-        fc.train(_tiny_args(tmp_path / name, **kw), quiet=True)
-        ck[name] = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
-    same = lambda a, b, part: all(torch.equal(a[part][k], b[part][k]) for k in a[part])
-    assert same(ck["w1"], ck["w2"], "actor")  # frozen through both iterations: still the initial actor
-    assert not same(ck["w2"], ck["w0"], "actor")  # without warm-up the same run moves it
-    assert not same(ck["w1"], ck["w2"], "critic")  # the critic learned in the second iteration
-
-
-def test_task_metrics_are_logged_and_printed(tmp_path, capsys):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    fc.train(_tiny_args(tmp_path, env="Go2Stairs", num_envs=2, num_steps=8, total_timesteps=32))
-    line = [s for s in capsys.readouterr().out.splitlines() if s.startswith("iter 2/2")][0]
-    assert " terrain_level " in line and " stairs_rise " in line
-    events = EventAccumulator(str(tmp_path))
-    events.Reload()
-    levels = [e.value for e in events.Scalars("env/terrain_level")]
-    assert len(levels) == 2 and all(0 <= v <= _genvs.STAIRS_LEVELS - 1 for v in levels)
-
-
-def test_init_from_starts_as_the_source_policy(tmp_path):
-    """--init-from: a checkpoint gives actor, critic and normalisers; an exported policy the actor mean and
-    normaliser; extra (history) observation columns start with zero weight, so the policy is the source's."""
-    fc.train(_tiny_args(tmp_path / "src", total_timesteps=256), quiet=True)
-    ckpt, x = torch.load(tmp_path / "src" / "checkpoint.pt", weights_only=True), torch.randn(5, 11) * 3
-    src_actor, src_norm = fc.Actor(11, 3, (16, 16)), fc.Normalizer(11)
-    src_actor.load_state_dict(ckpt["actor"])
-    src_norm.load_state_dict(ckpt["obs_norm"])
-    assert not torch.allclose(src_norm.mean, torch.zeros(11))  # the check below is not vacuous
-    for path in (tmp_path / "src" / "checkpoint.pt", tmp_path / "src" / "policy.pt"):
-        src = fc.load_init(str(path))
-        assert src["critic_kind"] == ("flow" if path.name == "checkpoint.pt" else None)
-        for k in (1, 3):
-            actor, norm = fc.Actor(11 * k, 3, (16, 16), init_std=0.3), fc.Normalizer(11 * k)
-            fc.init_actor(src, actor, norm)
-            older = torch.randn(5, 11 * (k - 1)) * 3  # other values in the older frames change nothing
-            with torch.no_grad():
-                torch.testing.assert_close(actor.mean(norm(torch.cat([x, older], 1))), src_actor.mean(src_norm(x)))
-            torch.testing.assert_close(actor.logstd.exp(), torch.full((3,), 0.3))
-    with pytest.raises(ValueError, match="widths must match"):
-        fc.init_actor(src, fc.Actor(11, 3, (32, 16)), fc.Normalizer(11))
-    with pytest.raises(ValueError, match="copies"):
-        fc.init_actor(src, fc.Actor(12, 3, (16, 16)), fc.Normalizer(12))
-    s = fc.train(_tiny_args(tmp_path / "ft", init_from=str(tmp_path / "src" / "checkpoint.pt"), total_timesteps=128),
-                 quiet=True)  # the whole path; the new run starts at step 0
-    assert s["global_step"] == 128
-    ft = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=True)
-    # the critic came with the reward scale its values are in: the new run's statistics continue the source's
-    assert ft["reward_scaler"]["count"] == ckpt["reward_scaler"]["count"] + 128
-
-
-def test_divergence_stops_with_one_line_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
-    calls, real = [], fc.weighted_ppo_loss
-
-    def poisoned(*a):
-        calls.append(1)
-        return real(*a) * (float("nan") if len(calls) > 4 else 1.0)  # 2 minibatches per iteration: NaN in iteration 3
-
-    monkeypatch.setattr(fc, "weighted_ppo_loss", poisoned)
-    with pytest.raises(fc.Diverged, match=r"^diverged at iteration 3: non-finite policy loss; the last good checkpoint"):
-        fc.train(_tiny_args(tmp_path, checkpoint_every=1), quiet=True)
-    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
-    assert ckpt["iteration"] == 2 and all(torch.isfinite(v).all() for v in ckpt["actor"].values())
-    # from the command line: one line, no tensor dump
-    p = _run(*TINY, "--learning-rate", "1e6", "--total-timesteps", "1280", "--run-dir", str(tmp_path / "cli"))
-    assert p.returncode == 1 and p.stderr.startswith("error: diverged at iteration ") and len(p.stderr.splitlines()) == 1
-
-
-def test_reward_scaler_running_return_is_checkpointed(tmp_path):
-    fc.train(_tiny_args(tmp_path, total_timesteps=256), quiet=True)
-    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["reward_scaler"]
-    assert state["ret"].abs().sum() > 0  # mid-episode discounted returns, not zeros
-    scaler = fc.RewardScaler(4, 0.99, "cpu")
-    scaler.load_state_dict(dict(state))
-    torch.testing.assert_close(scaler.ret, state["ret"])
-    torch.testing.assert_close(scaler.stats.var, state["var"])
-
-
-# ---------------------------------------------------------------- evaluation protocol
-
-def test_evaluation_uses_the_mean_action_and_a_frozen_normaliser():
-    torch.manual_seed(0)
-    env, ref = _envs.make("Hopper", 3, seed=5), _envs.make("Hopper", 3, seed=5)
-    actor, norm = fc.Actor(11, 3, (16, 16)), fc.Normalizer(11)
-    norm.update(torch.randn(100, 11) * 2 + 1)
-    stats, rng = {k: v.clone() for k, v in norm.state_dict().items()}, torch.get_rng_state()
-    got = fc.evaluate_policy(env, actor, norm, env.action_low, env.action_high)
-    assert torch.equal(torch.get_rng_state(), rng)  # no random draws: training's stream is untouched
-    assert all(torch.equal(v, stats[k]) for k, v in norm.state_dict().items())
-    # brute force: each env's first episode under a = clip(mu(normalise(o)))
-    obs, total, alive = ref.reset(), np.zeros(3), np.ones(3, bool)
-    while alive.any():
-        with torch.no_grad():
-            a = torch.clamp(actor.mean(norm(obs)), ref.action_low, ref.action_high)
-        obs, r, term, trunc, _ = ref.step(a)
-        total += np.where(alive, r.numpy(), 0.0)
-        alive &= ~(term | trunc).numpy()
-    assert got == pytest.approx(total.mean(), rel=1e-6)
-
-
-def test_evaluation_does_not_change_training(tmp_path):
-    fc.train(_tiny_args(tmp_path / "a", eval_every=0), quiet=True)
-    s = fc.train(_tiny_args(tmp_path / "b", eval_every=128, eval_episodes=2), quiet=True)
-    assert [st for st, _ in s["eval_curve"]] == [0, 128, 256, 384, 512]
-    a, b = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=True) for d in "ab")
-    for k in a["actor"]:
-        torch.testing.assert_close(a["actor"][k], b["actor"][k], rtol=0, atol=0)
-    assert s["eval_return"] == pytest.approx(np.mean([r for st, r in s["eval_curve"] if st >= 0.9 * 512]))
 
 
 # ---------------------------------------------------------------- train() wiring against brute force
@@ -725,12 +481,12 @@ def test_one_iteration_of_train_against_brute_force(tmp_path, monkeypatch):
     kappa[:batch] -> weights, and minibatch alignment of targets, weights and advantages."""
     N, T, gamma, lam, alpha = 3, 12, 0.9, 0.8, 0.5
     oracle, rec, pg_calls = _OracleCritic(), [], []
-    real_make, real_pg = _envs.make, fc.weighted_ppo_loss
-    monkeypatch.setattr(_envs.Hopper, "max_episode_steps", 5)  # time limits inside the rollout
+    real_make, real_pg = envs.make, fc.weighted_ppo_loss
+    monkeypatch.setattr(envs.Hopper, "max_episode_steps", 5)  # time limits inside the rollout
     monkeypatch.setattr(fc, "make_critic", lambda d, a: oracle)
     monkeypatch.setattr(fc.envs, "make", lambda *a, **k: rec.append(_Recorder(real_make(*a, **k))) or rec[-1])
     monkeypatch.setattr(fc, "weighted_ppo_loss", lambda lr, adv, w, c: pg_calls.append((adv, w)) or real_pg(lr, adv, w, c))
-    fc.train(_tiny_args(tmp_path, num_envs=N, num_steps=T, num_minibatches=4, update_epochs=2, gamma=gamma,
+    fc.train(tiny_args(tmp_path, num_envs=N, num_steps=T, num_minibatches=4, update_epochs=2, gamma=gamma,
                         gae_lambda=lam, cov_alpha=alpha, norm_obs=False, scale_rewards=False, total_timesteps=N * T),
              quiet=True)
     env = rec[0]
@@ -762,183 +518,426 @@ def test_one_iteration_of_train_against_brute_force(tmp_path, monkeypatch):
         np.testing.assert_allclose(mb_adv.numpy(), (a - a.mean()) / (a.std(ddof=1) + 1e-8), rtol=1e-3, atol=1e-4)
 
 
-def test_flow_critic_evaluate_and_loss_wiring():
-    from dataclasses import replace
+def test_critic_warmup_keeps_the_actor_while_the_critic_learns(tmp_path):
+    runs = {"w1": dict(critic_warmup=1, total_timesteps=128), "w2": dict(critic_warmup=2, total_timesteps=256),
+            "w0": dict(critic_warmup=0, total_timesteps=256)}
+    ck = {}
+    for name, kw in runs.items():
+        fc.train(tiny_args(tmp_path / name, **kw), quiet=True)
+        ck[name] = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
+    same = lambda a, b, part: all(torch.equal(a[part][k], b[part][k]) for k in a[part])
+    assert same(ck["w1"], ck["w2"], "actor")  # frozen through both iterations: still the initial actor
+    assert not same(ck["w2"], ck["w0"], "actor")  # without warm-up the same run moves it
+    assert not same(ck["w1"], ck["w2"], "critic")  # the critic learned in the second iteration
 
-    args = replace(fc.Args(), critic_hidden=(16, 16), n_samples=6, trunc_m=2, bf16="off")
-    critic, obs = fc.FlowCritic(3, args), torch.randn(5, 3)
-    torch.manual_seed(0)
-    v, boot, kappa = critic.evaluate(obs)
-    torch.manual_seed(0)
+
+def test_init_from_starts_as_the_source_policy(tmp_path):
+    """--init-from: a checkpoint gives actor, critic and normalisers; an exported policy the actor mean and
+    normaliser; extra (history) observation columns start with zero weight, so the policy is the source's."""
+    fc.train(tiny_args(tmp_path / "src", total_timesteps=256), quiet=True)
+    ckpt, x = torch.load(tmp_path / "src" / "checkpoint.pt", weights_only=True), torch.randn(5, 11) * 3
+    src_actor, src_norm = fc.Actor(11, 3, (16, 16)), fc.Normalizer(11)
+    src_actor.load_state_dict(ckpt["actor"])
+    src_norm.load_state_dict(ckpt["obs_norm"])
+    assert not torch.allclose(src_norm.mean, torch.zeros(11))  # the check below is not vacuous
+    for path in (tmp_path / "src" / "checkpoint.pt", tmp_path / "src" / "policy.pt"):
+        src = fc.load_init(str(path))
+        assert src["critic_kind"] == ("flow" if path.name == "checkpoint.pt" else None)
+        for k in (1, 3):
+            actor, norm = fc.Actor(11 * k, 3, (16, 16), init_std=0.3), fc.Normalizer(11 * k)
+            fc.init_actor(src, actor, norm)
+            older = torch.randn(5, 11 * (k - 1)) * 3  # other values in the older frames change nothing
+            with torch.no_grad():
+                torch.testing.assert_close(actor.mean(norm(torch.cat([x, older], 1))), src_actor.mean(src_norm(x)))
+            torch.testing.assert_close(actor.logstd.exp(), torch.full((3,), 0.3))
+    with pytest.raises(ValueError, match="widths must match"):
+        fc.init_actor(src, fc.Actor(11, 3, (32, 16)), fc.Normalizer(11))
+    with pytest.raises(ValueError, match="copies"):
+        fc.init_actor(src, fc.Actor(12, 3, (16, 16)), fc.Normalizer(12))
+    s = fc.train(tiny_args(tmp_path / "ft", init_from=str(tmp_path / "src" / "checkpoint.pt"), total_timesteps=128),
+                 quiet=True)  # the whole path; the new run starts at step 0
+    assert s["global_step"] == 128
+    ft = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=True)
+    # the critic came with the reward scale its values are in: the new run's statistics continue the source's
+    assert ft["reward_scaler"]["count"] == ckpt["reward_scaler"]["count"] + 128
+
+
+@pytest.mark.parametrize("symmetry, epochs, seeds, bound", [
+    ({"mirror_coef": 100.0}, 10, (1,), 0.6),  # measured: 0.64-0.68 against 1.55
+    # a weaker pull, through the advantages, that varies by seed (0.62-0.97 of plain on seeds 1-20, mean 0.77, AMD
+    # EPYC): the mean of three seeds, whose spread (~0.05) puts 0.9 ~2.6 spreads away on a CPU whose other float
+    # rounding draws other trajectories
+    ({"mirror_augment": True}, 30, (1, 2, 3), 0.9)])
+def test_mirror_loss_and_augmentation_make_the_actor_symmetric(tmp_path, symmetry, epochs, seeds, bound):
+    env = envs.make("Go2", num_envs=64, seed=3, history=2)
+    index, sign, a_index, a_sign = (torch.as_tensor(m) for m in env.mirror_maps())
+    obs = env.reset()
+    for _ in range(5):
+        obs, *_ = env.step(torch.randn(64, 12) * 0.3)
+    asym = {"plain": 0.0, "symmetric": 0.0}  # mean |mu(M s) - M mu(s)| / mean |mu(s)| on states no run trained on
+    for seed in seeds:
+        for name, kw in (("plain", {}), ("symmetric", symmetry)):
+            run = tmp_path / f"{name}{seed}"
+            fc.train(tiny_args(run, env="Go2", env_kwargs='{"history": 2}', num_envs=8, num_steps=16, seed=seed,
+                                update_epochs=epochs, learning_rate=3e-3, max_grad_norm=100.0, **kw), quiet=True)
+            policy = torch.jit.load(str(run / "policy.pt"))
+            with torch.no_grad():
+                mu = policy(obs)
+                asym[name] += ((policy(obs[:, index] * sign.float()) - mu[:, a_index] * a_sign.float()).abs().mean()
+                               / mu.abs().mean()).item() / len(seeds)
+    assert asym["symmetric"] < bound * asym["plain"], asym
+
+
+def test_task_metrics_are_logged_and_printed(tmp_path, capsys):
+    fc.train(tiny_args(tmp_path, env="Go2Stairs", num_envs=2, num_steps=8, total_timesteps=32))
+    line = [s for s in capsys.readouterr().out.splitlines() if s.startswith("iter 2/2")][0]
+    assert " terrain_level " in line and " stairs_rise " in line
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    levels = [e.value for e in events.Scalars("env/terrain_level")]
+    assert len(levels) == 2 and all(0 <= v <= envs.STAIRS_LEVELS - 1 for v in levels)
+
+
+def test_flowcritic_improves_return_on_hopper(tmp_path):
+    # ~30 s: 41k steps of Hopper at the cpu preset. The untrained mean action falls within ~130 reward
+    # (evaluation) and training episodes of the random policy end at ~20.
+    p = _run("--env", "Hopper", "--total-timesteps", "40960", "--eval-every", "20480", "--threads", "1",
+             "--run-dir", str(tmp_path))
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = p.stdout.strip().splitlines()
+    early = np.nanmean([float(l.split(" return ")[1].split()[0]) for l in lines[:8]
+                        if " return " in l and " return - " not in l])
+    summary = json.loads(lines[-1])
+    assert summary["episodic_return"] > 2 * early, (early, summary)
+    (s0, first), (s1, final) = summary["eval_curve"][0], summary["eval_curve"][-1]
+    assert (s0, s1) == (0, 40960) and final > 1.5 * first, summary["eval_curve"]
+
+
+# ---------------------------------------------------------------- runs: resume, signals, divergence, a full disk
+
+def _assert_policy_is_the_checkpoints_actor(path, ckpt, hidden):
+    """An exported Hopper policy (11 observations, 3 actions) computes the checkpoint's actor mean; its metadata."""
+    policy, meta = fc.load_policy(str(path))
+    actor, norm = fc.Actor(11, 3, hidden), fc.Normalizer(11)
+    actor.load_state_dict(ckpt["actor"])
+    norm.load_state_dict(ckpt["obs_norm"])
+    obs = torch.randn(4, 11) * 3
     with torch.no_grad():
-        z = fc.sample_returns(critic.field, obs, torch.randn(5, 6), args.ode_steps)
-    torch.testing.assert_close(boot, z[:, :1])  # the target's single sample is one of the n (Eq. 14-15)
-    torch.testing.assert_close(v, torch.tensor([sorted(row)[:4] for row in z.tolist()]).mean(-1))
-    torch.testing.assert_close(kappa, z.std(-1, unbiased=False) / z.mean(-1).abs())
-    # the clipped loss compares against the field as it was at begin_update (Eq. 18-20)
-    critic.begin_update()
-    old = copy.deepcopy(critic.field)
+        torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
+    return meta
+
+
+def test_resume_continues_and_export_matches_actor(tmp_path):
+    p = _run(*tiny_cli(total_timesteps=256, run_dir=tmp_path))
+    assert p.returncode == 0, p.stderr[-2000:]
+    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "512")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout.strip().splitlines()[-1])["global_step"] == 512
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert ckpt["global_step"] == 512
+    meta = _assert_policy_is_the_checkpoints_actor(tmp_path / "policy.pt", ckpt, (16, 16))
+    assert meta["format"] == "flowcritic-policy/1" and meta["obs_dim"] == 11 and meta["act_dim"] == 3
+
+
+def test_export_survives_an_edit_of_flowcritic_py_under_a_running_training(tmp_path):
+    # TorchScript reads a class's source from the file at its first compile (without the early compile, lines added
+    # above the class after the import make the export fail); a training compiles the export at its start
+    src = (ROOT / "flowcritic.py").read_text()
+    path = tmp_path / "flowcritic_copy.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    actor, norm = mod.Actor(11, 3, (16, 16)), mod.Normalizer(11)
+    mod.script_policy(actor, norm)  # as a run does at its start
+    path.write_text("# an edit\n# of the file\n" + src)
+    mod.export_policy(str(tmp_path / "p.pt"), actor, norm, {"format": "flowcritic-policy/1"})
+    policy, _ = fc.load_policy(str(tmp_path / "p.pt"))
+    obs = torch.randn(4, 11)
     with torch.no_grad():
-        critic.field.net[-1].bias += 1.0  # moves every velocity by 1 > delta
-    target = torch.randn(5, 1)
-    for vclip in (True, False):
-        critic.args = replace(args, vclip=vclip)
-        torch.manual_seed(1)
-        got = critic.loss(obs, target)
-        torch.manual_seed(1)
-        eps, t = torch.randn(5), torch.rand(5)
-        o, u = fc.flow_path(eps, target[:, 0], t)
-        v_new, v_old = critic.field(obs, o, t), old(obs, o, t)
-        want = torch.max((v_new - u) ** 2, (v_old + (v_new - v_old).clamp(-0.2, 0.2) - u) ** 2) if vclip else (v_new - u) ** 2
-        torch.testing.assert_close(got, want.mean())
+        torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
 
 
-def test_ensemble_min_mean_and_quantile_columns():
-    from dataclasses import replace
+def test_corrupt_resume_file_is_refused(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    p = _run("--resume", str(bad), timeout=60)
+    assert p.returncode != 0 and "Traceback" not in p.stderr
+    assert "is not a checkpoint written by flowcritic.py" in p.stderr
 
-    args = replace(fc.Args(), critic_hidden=(8,))
-    obs = torch.randn(6, 4)
-    for reduce in ("mean", "min"):
-        c = fc.EnsembleCritic(4, args, k=3, reduce=reduce)
-        v, boot, kappa = c.evaluate(obs)
+
+def test_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path):
+    assert _run(*tiny_cli(total_timesteps=128, run_dir=tmp_path)).returncode == 0
+    before = _files(tmp_path)
+    p = _run(*tiny_cli(total_timesteps=128, run_dir=tmp_path, seed=2))
+    assert p.returncode != 0 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "already holds a run" in p.stderr and "--resume" in p.stderr
+    assert _files(tmp_path) == before
+    dead = tmp_path / "dead"  # a run stopped before its first checkpoint: only its TensorBoard log
+    dead.mkdir()
+    (dead / "events.out.tfevents.1.vm.1.0").write_bytes(b"a log")
+    p = _run(*tiny_cli(total_timesteps=128, run_dir=dead))
+    assert p.returncode != 0 and p.stderr.startswith("error: ") and "left no checkpoint.pt" in p.stderr, p.stderr
+    assert _files(dead) == {"events.out.tfevents.1.vm.1.0": b"a log"}
+
+
+def test_resume_continues_in_the_checkpoints_own_folder(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert _run(*tiny_cli(total_timesteps=128, eval_every=128, run_dir=a)).returncode == 0
+    before = _files(a)
+    b.mkdir()
+    (b / "checkpoint.pt").write_bytes((a / "checkpoint.pt").read_bytes())
+    # a copied checkpoint continues where it now lies; the other spelling of the flag counts too
+    p = _run("--resume", str(b / "checkpoint.pt"), "--total_timesteps", "256", "--checkpoint-every", "1")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert _files(a) == before
+    summary = json.load(open(b / "summary.json"))
+    assert summary["global_step"] == 256 and summary["run_dir"] == str(b)
+    assert [s for s, _ in summary["eval_curve"]] == [0, 128, 256]  # the first run's evaluations are kept
+    assert torch.load(b / "checkpoint.pt", weights_only=True)["global_step"] == 256
+
+
+def test_keep_every_keeps_numbered_snapshots_that_resume_only_in_a_new_folder(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    # 4 iterations of 128 steps; checkpoints every 3, kept every 2: checkpoint.pt at 3 and 4, kept at 2 and 4
+    p = _run(*tiny_cli(checkpoint_every=3, keep_every=2, run_dir=a))
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert sorted(f for f in os.listdir(a) if f.endswith(".pt")) == [
+        "checkpoint.pt", "checkpoint_2.pt", "checkpoint_4.pt", "policy.pt", "policy_2.pt", "policy_4.pt"]
+    kept = torch.load(a / "checkpoint_2.pt", weights_only=True)
+    assert (kept["iteration"], kept["global_step"]) == (2, 256)
+    assert (a / "checkpoint_4.pt").read_bytes() == (a / "checkpoint.pt").read_bytes()
+    assert _assert_policy_is_the_checkpoints_actor(a / "policy_2.pt", kept, (16, 16))["global_step"] == 256
+    # continued in its own folder it would overwrite the run's later checkpoint.pt: refused, nothing written
+    before = _files(a)
+    p = _run("--resume", str(a / "checkpoint_2.pt"), "--total-timesteps", "768")
+    assert p.returncode != 0 and len(p.stderr.strip().splitlines()) == 1 and "--run-dir" in p.stderr, p.stderr
+    assert _files(a) == before
+    # in a new folder it continues from iteration 2, keeping on the run's own --keep-every
+    p = _run("--resume", str(a / "checkpoint_2.pt"), "--total-timesteps", "768", "--run-dir", str(b))
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert _files(a) == before
+    assert sorted(f for f in os.listdir(b) if f.startswith("checkpoint")) == [
+        "checkpoint.pt", "checkpoint_4.pt", "checkpoint_6.pt"]
+    assert torch.load(b / "checkpoint.pt", weights_only=True)["global_step"] == 768
+
+
+@pytest.mark.parametrize("flag", [["--learning-rate", "1e-3"], ["--env", "Walker2d"], ["--critic", "mse"],
+                                  ["--num-envs", "8"], ["--preset", "paper"], ["--no-vclip"]])
+def test_resume_refuses_flags_that_change_the_run(tmp_path, flag):
+    assert _run(*tiny_cli(total_timesteps=128, run_dir=tmp_path)).returncode == 0
+    before = _files(tmp_path)
+    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "256", *flag)
+    assert p.returncode != 0 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert "start a new run" in p.stderr
+    assert _files(tmp_path) == before
+
+
+@pytest.mark.parametrize("argv", [["--preset", "paper"], ["--preset=paper"], ["--preset", "cpu", "--preset=paper"]])
+def test_preset_is_read_in_either_spelling(argv):
+    args, table1 = fc.parse_args([*argv, "--env", "Hopper"]), fc.Args()  # the paper preset is Args' defaults
+    assert args.preset == "paper" and all(getattr(args, k) == getattr(table1, k) for k in fc.PRESETS["cpu"])
+    assert fc.parse_args(["--preset=paper", "--num-envs", "8"]).num_envs == 8  # explicit flags still win
+
+
+def test_resume_keeps_the_curriculum_levels(tmp_path):
+    go2 = tiny_cli(env="Go2Clutter", env_kwargs='{"clutter_levels": 10}', num_steps=8, total_timesteps=32,
+                   run_dir=tmp_path)
+    assert _run(*go2).returncode == 0
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert ckpt["env_curriculum"]["level"].tolist() and ckpt["env_curriculum"]["level"].max() <= 3  # init levels
+    ckpt["env_curriculum"]["level"][:] = 9
+    torch.save(ckpt, tmp_path / "checkpoint.pt")
+    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "64")
+    assert p.returncode == 0, p.stderr[-2000:]
+    levels = [float(l.split("clutter_level ")[1].split()[0]) for l in p.stdout.splitlines() if l.startswith("iter")]
+    assert levels and levels[0] > 8  # where the run left off (a fall moves one env down one level)
+
+
+def test_resuming_a_finished_run_rewrites_nothing(tmp_path):
+    assert _run(*tiny_cli(total_timesteps=128, run_dir=tmp_path)).returncode == 0
+    before = _files(tmp_path)
+    p = _run("--resume", str(tmp_path / "checkpoint.pt"))
+    assert p.returncode == 0 and "nothing to do" in p.stdout, p.stderr
+    assert _files(tmp_path) == before
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_signal_writes_a_checkpoint_and_exits_cleanly(tmp_path, sig):
+    p = subprocess.Popen([sys.executable, str(ROOT / "flowcritic.py"),
+                          *tiny_cli(total_timesteps=10_000_000, checkpoint_every=100_000, run_dir=tmp_path)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    while not p.stdout.readline().startswith("iter 2/"):
+        assert p.poll() is None, p.stderr.read()
+    p.send_signal(getattr(signal, sig))
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 128 + getattr(signal, sig), err
+    assert "Traceback" not in err and "resume with" in out
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert ckpt["global_step"] >= 256 and not list(tmp_path.glob("*.tmp"))  # no temporary file left
+    assert not (tmp_path / "summary.json").exists()  # a stopped run is not a finished one
+    p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", str(ckpt["global_step"] + 128))
+    assert p.returncode == 0 and json.loads(p.stdout.splitlines()[-1])["global_step"] == ckpt["global_step"] + 128
+
+
+def test_a_run_folder_in_use_is_refused_in_one_line_and_free_again_once_released(tmp_path):
+    """Each run holds an exclusive flock on RUN_DIR/.lock from its start: a second process on the folder, a fresh
+    run or a resume, is refused before it writes anything; once the holder is gone the same command runs."""
+    refused = f"error: {tmp_path} is in use by another running flowcritic.py; choose another --run-dir\n"
+    cmd = tiny_cli(total_timesteps=128, run_dir=tmp_path)
+    with open(tmp_path / ".lock", "a") as lock:  # as a running flowcritic.py holds it
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        p = _run(*cmd)
+        assert p.returncode != 0 and "Traceback" not in p.stderr and p.stdout == "", p.stderr
+        assert len(p.stderr.splitlines()) == 1 and "in use by another" in p.stderr and p.stderr == refused, p.stderr
+        assert os.listdir(tmp_path) == [".lock"]
+    p = _run(*cmd)  # released: the same command runs
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout.splitlines()[-1])["global_step"] == 128
+    before = _files(tmp_path)
+    with open(tmp_path / ".lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        p = _run("--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "256")
+        assert p.returncode != 0 and p.stderr == refused and p.stdout == "", p.stderr
+        assert _files(tmp_path) == before
+
+
+def test_full_disk_ends_in_one_line_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    """A write that finds the disk full (ENOSPC half way through iteration 3's checkpoint.pt) stops the run with one
+    line naming the kept checkpoint, that of iteration 2, intact; no temporary file is left; it resumes later."""
+    real_open, writes = open, []
+
+    class FullDisk:
+        def __init__(self, f):
+            self.f = f
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+        def write(self, data):
+            self.f.write(data[:len(data) // 2])
+            self.f.flush()
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    def filling_open(path, mode="r", *a, **kw):  # write_atomic's temporary files: checkpoint.pt, policy.pt, ...
+        f = real_open(path, mode, *a, **kw)
+        if str(path).endswith(".tmp"):
+            writes.append(os.path.basename(path))
+            if len(writes) == 5:
+                return FullDisk(f)
+        return f
+
+    monkeypatch.setattr(fc, "open", filling_open, raising=False)  # flowcritic's own calls to open()
+    monkeypatch.setattr(sys, "argv", ["flowcritic.py", *tiny_cli(checkpoint_every=1, run_dir=tmp_path)])
+    with pytest.raises(SystemExit) as stop:
+        fc.main()
+    assert writes[4].startswith(f"checkpoint.pt.{os.getpid()}.") and len(writes) == 5  # and nothing after it
+    message, ckpt_path = stop.value.code, tmp_path / "checkpoint.pt"
+    assert isinstance(message, str) and "\n" not in message, message  # the interpreter prints it, exits with 1
+    assert message.startswith("error: ") and "No space left on device" in message, message
+    assert message.endswith(f"the last good checkpoint is kept: {ckpt_path}"), message
+    assert "Traceback" not in capsys.readouterr().err
+    ckpt = torch.load(ckpt_path, weights_only=True)
+    assert (ckpt["iteration"], ckpt["global_step"]) == (2, 256)
+    _assert_policy_is_the_checkpoints_actor(tmp_path / "policy.pt", ckpt, (16, 16))
+    assert not list(tmp_path.glob("*.tmp")) and not (tmp_path / "summary.json").exists()
+    # Room again: the run continues from iteration 2, in this process too (the stopped run released its lock,
+    # though its traceback still holds the Runner).
+    monkeypatch.delattr(fc, "open")
+    assert fc.train(fc.parse_args(["--resume", str(ckpt_path)]), quiet=True)["global_step"] == 512
+
+
+def test_resume_of_a_finished_run_writes_a_policy_or_summary_that_did_not_land(tmp_path):
+    """A full disk (or a signal) at the last iteration can leave a finished checkpoint without policy.pt or
+    summary.json; a resume then writes what is missing instead of saying there is nothing to do."""
+    p = _run(*tiny_cli(run_dir=tmp_path))
+    assert p.returncode == 0, p.stderr[-2000:]
+    summary = json.load(open(tmp_path / "summary.json"))
+    for missing in ("policy.pt", "summary.json"):
+        (tmp_path / missing).unlink()
+        p = _run("--resume", str(tmp_path / "checkpoint.pt"))
+        assert p.returncode == 0 and "nothing to do" not in p.stdout, p.stdout + p.stderr[-2000:]
+        assert (tmp_path / "policy.pt").exists() and (tmp_path / "summary.json").exists()
+        again = json.load(open(tmp_path / "summary.json"))
+        assert {k: again[k] for k in ("global_step", "eval_return", "episodic_return")} == \
+            {k: summary[k] for k in ("global_step", "eval_return", "episodic_return")}
+        ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+        _assert_policy_is_the_checkpoints_actor(tmp_path / "policy.pt", ckpt, (16, 16))
+    p = _run("--resume", str(tmp_path / "checkpoint.pt"))  # now complete: nothing runs, nothing is rewritten
+    assert p.returncode == 0 and p.stdout.startswith("nothing to do"), p.stdout
+
+
+def test_divergence_stops_with_one_line_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    calls, real = [], fc.weighted_ppo_loss
+
+    def poisoned(*a):
+        calls.append(1)
+        return real(*a) * (float("nan") if len(calls) > 4 else 1.0)  # 2 minibatches per iteration: NaN in iteration 3
+
+    monkeypatch.setattr(fc, "weighted_ppo_loss", poisoned)
+    with pytest.raises(fc.Diverged, match=r"^diverged at iteration 3: non-finite policy loss; the last good checkpoint"):
+        fc.train(tiny_args(tmp_path, checkpoint_every=1), quiet=True)
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert ckpt["iteration"] == 2 and all(torch.isfinite(v).all() for v in ckpt["actor"].values())
+    # from the command line: one line, no tensor dump
+    p = _run(*tiny_cli(learning_rate=1e6, total_timesteps=1280, run_dir=tmp_path / "cli"))
+    assert p.returncode == 1 and p.stderr.startswith("error: diverged at iteration ") and len(p.stderr.splitlines()) == 1
+
+
+def test_reward_scaler_running_return_is_checkpointed(tmp_path):
+    fc.train(tiny_args(tmp_path, total_timesteps=256), quiet=True)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["reward_scaler"]
+    assert state["ret"].abs().sum() > 0  # mid-episode discounted returns, not zeros
+    scaler = fc.RewardScaler(4, 0.99, "cpu")
+    scaler.load_state_dict(dict(state))
+    torch.testing.assert_close(scaler.ret, state["ret"])
+    torch.testing.assert_close(scaler.stats.var, state["var"])
+
+
+# ---------------------------------------------------------------- evaluation protocol
+
+def test_evaluation_uses_the_mean_action_and_a_frozen_normaliser():
+    torch.manual_seed(0)
+    env, ref = envs.make("Hopper", 3, seed=5), envs.make("Hopper", 3, seed=5)
+    actor, norm = fc.Actor(11, 3, (16, 16)), fc.Normalizer(11)
+    norm.update(torch.randn(100, 11) * 2 + 1)
+    stats, rng = {k: v.clone() for k, v in norm.state_dict().items()}, torch.get_rng_state()
+    got = fc.evaluate_policy(env, actor, norm, env.action_low, env.action_high)
+    assert torch.equal(torch.get_rng_state(), rng)  # no random draws: training's stream is untouched
+    assert all(torch.equal(v, stats[k]) for k, v in norm.state_dict().items())
+    # brute force: each env's first episode under a = clip(mu(normalise(o)))
+    obs, total, alive = ref.reset(), np.zeros(3), np.ones(3, bool)
+    while alive.any():
         with torch.no_grad():
-            each = torch.cat([net(obs) for net in c.nets], -1)
-        torch.testing.assert_close(v, each.mean(-1) if reduce == "mean" else each.min(-1).values)
-        assert kappa is None and boot.shape == (6, 1)
-        target = torch.randn(6, 1)
-        torch.testing.assert_close(c.loss(obs, target), ((each - target) ** 2).mean())
-    q = fc.QuantileCritic(4, replace(args, n_quantiles=7))
-    v, boot, _ = q.evaluate(obs)
-    assert boot.shape == (6, 7)
-    torch.testing.assert_close(v, boot.mean(-1))  # each quantile column gets its own lambda-return target
+            a = torch.clamp(actor.mean(norm(obs)), ref.action_low, ref.action_high)
+        obs, r, term, trunc, _ = ref.step(a)
+        total += np.where(alive, r.numpy(), 0.0)
+        alive &= ~(term | trunc).numpy()
+    assert got == pytest.approx(total.mean(), rel=1e-6)
 
 
-# ---------------------------------------------------------------- results driver
-
-def _grid(tmp_path, *extra):
-    return _sp.run([_sys.executable, _os.path.join(ROOT, "results", "grid.py"), "--out", str(tmp_path / "out"),
-                    "--runs-dir", str(tmp_path / "runs"), "--readme", "", "--only", "main", "--tasks", "Hopper",
-                    "--seeds", "1", "--steps", "256", "--jobs", "2", "--extra", " ".join(TINY[2:]), *extra],
-                   capture_output=True, text=True, timeout=300, cwd=ROOT)
-
-
-def test_grid_driver_resumes_interrupted_runs_and_skips_finished_ones(tmp_path):
-    import csv
-
-    (tmp_path / "out").mkdir()
-    interrupted = tmp_path / "runs" / "cpu" / "Hopper_flow_s1"
-    assert _run(*TINY, "--seed", "1", "--total-timesteps", "128", "--checkpoint-every", "10", "--exp-name", "cpu",
-                "--critic", "flow", "--run-dir", str(interrupted)).returncode == 0
-    (interrupted / "summary.json").unlink()  # as a stop leaves it: a checkpoint, no summary
-    p = _grid(tmp_path)
-    assert p.returncode == 0, p.stdout + p.stderr
-    assert "--resume" in (interrupted / "stdout.log").read_text()
-    rows = list(csv.DictReader(open(tmp_path / "out" / "runs.csv")))
-    assert sorted((r["critic"], r["steps"]) for r in rows) == [("flow", "256"), ("mse", "256")]
-    curves = list(csv.DictReader(open(tmp_path / "out" / "curves.csv")))
-    assert sorted({(r["critic"], r["step"]) for r in curves}) == [(c, s) for c in ("flow", "mse") for s in ("0", "128", "256")]
-    p = _grid(tmp_path)
-    assert "2 of 2 runs done" in p.stdout and len(list(csv.DictReader(open(tmp_path / "out" / "runs.csv")))) == 2
-    assert (tmp_path / "out" / "curves.png").exists()
+def test_evaluation_does_not_change_training(tmp_path):
+    fc.train(tiny_args(tmp_path / "a", eval_every=0), quiet=True)
+    s = fc.train(tiny_args(tmp_path / "b", eval_every=128, eval_episodes=2), quiet=True)
+    assert [st for st, _ in s["eval_curve"]] == [0, 128, 256, 384, 512]
+    a, b = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=True) for d in "ab")
+    for k in a["actor"]:
+        torch.testing.assert_close(a["actor"][k], b["actor"][k], rtol=0, atol=0)
+    assert s["eval_return"] == pytest.approx(np.mean([r for st, r in s["eval_curve"] if st >= 0.9 * 512]))
 
 
-def test_grid_driver_stopped_by_a_signal_keeps_its_runs_and_starts_nothing(tmp_path):
-    import signal
-    import time
-
-    cmd = [_sys.executable, _os.path.join(ROOT, "results", "grid.py"), "--out", str(tmp_path / "out"), "--runs-dir",
-           str(tmp_path / "runs"), "--readme", "", "--only", "main", "--tasks", "Hopper", "--seeds", "2",
-           "--steps", "100000", "--jobs", "2", "--extra", " ".join(TINY[2:])]
-    (tmp_path / "out").mkdir()
-    p = _sp.Popen(cmd, stdout=_sp.PIPE, stderr=_sp.STDOUT, text=True, cwd=ROOT)
-    logs = [tmp_path / "runs" / "cpu" / f"Hopper_{c}_s1" / "stdout.log" for c in ("flow", "mse")]
-    deadline = time.time() + 120
-    while not all(l.exists() and "iter " in l.read_text() for l in logs) and time.time() < deadline:
-        time.sleep(0.2)
-    p.send_signal(signal.SIGTERM)
-    out = p.communicate(timeout=120)[0]
-    assert p.returncode == 128 + signal.SIGTERM, out
-    assert out.count("start ") == 2 and out.count("stopped ") == 2 and "FAILED" not in out, out
-    assert all((l.parent / "checkpoint.pt").exists() for l in logs)  # each run resumes where it stopped
-    assert not (tmp_path / "out" / "runs.csv").exists()
-
-
-def test_grid_output_into_a_closed_pipe_leaves_the_driver_supervising(monkeypatch):
-    # `grid.py | head -1`: the driver must outlive its reader, or its runs would go on unsupervised
-    _sys.path.insert(0, _os.path.join(ROOT, "results"))
-    import grid
-    read, write = _os.pipe()
-    _os.close(read)
-    out = _os.fdopen(write, "w")
-    monkeypatch.setattr(_sys, "stdout", out)
-    grid.say("start ...")
-    grid.say("done ...")  # and after it, quietly
-    out.close()  # what was left in the buffer goes nowhere, without an error
-
-
-def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_and_the_fifth_last():
-    _sys.path.insert(0, _os.path.join(ROOT, "results"))
-    import grid
-
-    jobs = grid.grid(grid.TASKS, range(1, 6), range(1, 4))
-    assert len(jobs) == len(set(jobs))
-    kinds = [("main" if c in ("flow", "mse") and v == "cpu" else "base" if c in ("avc", "cve", "qd") else "other")
-             for _, c, v, _ in jobs]
-    assert [k for k in kinds if k != "other"] == ["main"] * 50 + ["base"] * 45
-    base = [t for (t, c, _, _), k in zip(jobs, kinds) if k == "base"]
-    assert set(base[:36]) == set(grid.TASKS[:4]) and set(base[36:]) == {grid.TASKS[4]}
-    after_main = max(i for i, k in enumerate(kinds) if k == "main") + 1
-    assert kinds[after_main + 36:] == ["other"] * (len(jobs) - after_main - 45) + ["base"] * 9  # ablations, Table I
-    assert grid.grid(grid.TASKS, range(1, 6), range(1, 4), ("baselines",)) == [j for j, k in zip(jobs, kinds)
-                                                                               if k == "base"]
-
-
-def test_results_table_from_a_synthetic_csv():
-    _sys.path.insert(0, _os.path.join(ROOT, "results"))
-    import grid
-
-    rows = [dict(env="Hopper", critic=c, variant="cpu", seed=s, eval_return=v)
-            for c, vals in (("flow", [10, 11, 12]), ("mse", [1, 2, 3]), ("qd", [5, 5, 6])) for s, v in enumerate(vals)]
-    rows += [dict(env="Ant", critic=c, variant="cpu", seed=s, eval_return=v)
-             for c, vals in (("flow", [1, 5, 9]), ("mse", [2, 6, 8])) for s, v in enumerate(vals)]
-    rows += [dict(env="Ant", critic="mse", variant="no_vclip", seed=9, eval_return=1e6)]  # not the cpu variant
-    rows += [dict(env="Ant", critic="avc", variant="cpu", seed=1, eval_return=3.4)]  # one seed: no std
-    md = grid.table(rows).splitlines()
-    hopper, ant = next(l for l in md if l.startswith("| Hopper")), next(l for l in md if l.startswith("| Ant"))
-    assert "**11 ± 1 (3)**" in hopper and "| 2 ± 1 (3) |" in hopper and "wins" in hopper
-    assert "**5 ± 2 (3)**" in ant.split("|")[3] and "tie" in ant  # mse best on Ant, CI over 0
-    assert ant.split("|")[4].strip() == "3 (1)"
-    d, lo, hi = grid.bootstrap_diff([10, 11, 12], [1, 2, 3])
-    assert d == 9 and 7 <= lo <= 9 <= hi <= 11
-    vs = grid.versus(rows).splitlines()  # FlowCritic - PPO, PPO_AVC, PPO_CVE, PPO_QD
-    hopper, ant = next(l for l in vs if l.startswith("| Hopper")), next(l for l in vs if l.startswith("| Ant"))
-    cells = [c.strip() for c in hopper.split("|")[2:6]]
-    assert cells[0].startswith("+9 [") and cells[0].endswith("wins") and cells[1:3] == ["–", "–"]
-    assert cells[3].startswith("+6 [") and cells[3].endswith("wins")  # flow 10-12 vs qd 5-6
-    assert "tie" in ant.split("|")[2] and ant.split("|")[3].strip() == "–"  # one avc seed: no interval
-    assert not any(l.startswith("| Humanoid") for l in vs)
-
-
-def test_grid_report_into_another_folder_leaves_the_readme_alone(tmp_path):
-    readme = open(_os.path.join(ROOT, "README.md"), "rb").read()
-    p = _sp.run([_sys.executable, _os.path.join(ROOT, "results", "grid.py"), "--report", "--out", str(tmp_path)],
-                capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert p.returncode == 0, p.stderr
-    assert open(_os.path.join(ROOT, "README.md"), "rb").read() == readme
-
-# ===================================================================== envs.py (benchmarks)
-import gymnasium as _gym
-
-import envs as _envs
-
+# ===================================================================== envs.py: the Gymnasium tasks against Gymnasium
 
 @pytest.mark.parametrize("task", ["Ant", "Humanoid", "HalfCheetah", "Hopper", "Walker2d"])
 def test_envs_parity_with_gymnasium_v5(task):
     """Same state and actions in envs.py and Gymnasium's <task>-v5: same obs, reward, terminated, truncated."""
     n, seed, limit, steps = 2, 3, 120, 260
-    env = _envs.make(task, n, seed=seed)
+    env = envs.make(task, n, seed=seed)
     env.max_episode_steps = limit  # exercises truncation and its auto-reset within the test
-    refs = [_gym.make(f"{task}-v5", max_episode_steps=limit) for _ in range(n)]
+    refs = [gym.make(f"{task}-v5", max_episode_steps=limit) for _ in range(n)]
     obs = env.reset().numpy()
     ref_obs = np.stack([g.reset(seed=seed + i)[0] for i, g in enumerate(refs)])
     np.testing.assert_allclose(obs, ref_obs, rtol=1e-6, atol=1e-6)  # same reset noise as Gymnasium's seeding
@@ -972,7 +971,7 @@ def test_envs_parity_with_gymnasium_v5(task):
 
 
 def test_envs_final_obs_and_autoreset():
-    env = _envs.make("Hopper", 4, seed=0)
+    env = envs.make("Hopper", 4, seed=0)
     env.max_episode_steps = 15
     obs = env.reset()
     torch.manual_seed(0)
@@ -1003,7 +1002,7 @@ def test_envs_final_obs_and_autoreset():
 
 def test_envs_same_seed_same_trajectories():
     def rollout(seed):
-        env = _envs.make("Walker2d", 3, seed=seed)
+        env = envs.make("Walker2d", 3, seed=seed)
         out = [env.reset()]
         g = torch.Generator().manual_seed(1)
         for _ in range(60):
@@ -1015,90 +1014,19 @@ def test_envs_same_seed_same_trajectories():
     assert not torch.allclose(rollout(5), rollout(6))
 
 
-def test_envs_bad_input():
-    with pytest.raises(ValueError, match="Ant"):
-        _envs.make("NoSuchEnv-v0", 2)
-    env = _envs.make("HalfCheetah", 2)
-    env.reset()
-    with pytest.raises(ValueError, match="shape"):
-        env.step(torch.zeros(3, env.act_dim))
-    with pytest.raises(ValueError, match="non-finite"):
-        env.step(torch.tensor([[0.0] * 5 + [float("nan")], [0.0] * 6]))
-    qpos, qvel = env.qpos.copy(), env.qvel.copy()
-    for bad in (qpos.ravel(), qpos.T, qpos[:1]):  # same number of values, or too few: never reshaped
-        with pytest.raises(ValueError, match=r"qpos must have shape \(2, 9\)"):
-            env.set_state(bad, qvel)
-    pendulum = _envs.make("InvertedPendulum-v5", 2)
-    with pytest.raises(ValueError, match=r"qvel must have shape \(2, 2\)"):
-        pendulum.set_state(np.zeros((2, 2)), np.zeros(4))
-
-
-BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
-    ("Go2", 2, {"noise": "false"}, "noise must be true or false, got 'false'"),
-    ("Go2", 2, {"randomize": 1}, "randomize must be true or false"),
-    ("Go2", 2, {"nosie": False}, "unknown option nosie; valid: .*noise"),
-    ("Go2", 2, {"kp": "20"}, "kp must be a number"),
-    ("Go2", 2, {"kd": float("nan")}, "kd must be a number"),
-    ("Go2", 2, {"frame_skip": 0}, "frame_skip must be >= 1"),
-    ("Go2", 2, {"push_interval_steps": 2.5}, "push_interval_steps must be an integer"),
-    ("Go2", 2, {"command_range": [1.0, 0.5]}, "command_range must be 3 numbers"),
-    ("Go2", 2, {"reward_scales": {"speed": 1.0}}, "reward_scales must be a dict of numbers with keys from"),
-    ("Go2", 2, {"tracking_sigma": 0}, "tracking_sigma must be a finite number > 0, got 0.0"),
-    ("Go2", 2, {"tracking_sigma": float("inf")}, "tracking_sigma must be a finite number > 0, got inf"),
-    ("Go2", 2, {"foot_height_target": -0.1}, "foot_height_target must be a finite number > 0, got -0.1"),
-    ("Go2", 2, {"gait_swing_hold": 1.0}, r"gait_swing_hold must be in \[0, 1\), got 1.0"),
-    ("Go2", 2, {"randomize_corner_prob": 1.5}, r"randomize_corner_prob must be in \[0, 1\], got 1.5"),
-    ("Go2", 2, {"history": 0}, "history must be >= 1, got 0"),
-    ("Go2", 2, {"command_nonzero_prob": [1.0, 1.0, 1.0]}, "unknown option command_nonzero_prob"),  # removed knobs
-    ("Go2", 2, {"randomize_ramp": 1000}, "unknown option randomize_ramp"),
-    ("Go2", 2, {"reward_scales": {"feet_height": -1.0}}, "reward_scales must be a dict of numbers with keys from"),
-    ("Go2", 2, {"reward_scales": {"feet_clearance": -1.0}}, "reward_scales must be a dict of numbers with keys from"),
-    ("Go2Clutter", 2, {"init_max_level": -1}, "init_max_level must be >= 0, got -1"),
-    ("Go2Clutter", 2, {"clutter_levels": 0}, "clutter_levels must be >= 1, got 0"),
-    ("Go2Stairs", 2, {"init_max_level": 10}, r"init_max_level must be in \[0, 9\]"),
-    ("Go2Stairs", 2, {"init_min_level": 4}, r"init_min_level must be in \[0, init_max_level\]"),
-    ("Hopper", 2, {"healthy_z_range": [0.7]}, "healthy_z_range must be 2 numbers"),
-    ("Hopper", 2, {"step": 1}, "unknown option step"),  # a method is not an option
-    ("Hopper", 2, {"xml": "/nonexistent.xml"}, "is not a file"),
-    ("Hopper", 2, {"xml": _os.path.join(ROOT, "README.md")}, "xml .* does not load: XML parse error"),
-    ("Go2", 2, {"xml": _os.path.join(_envs.GYM_ASSETS, "ant.xml")}, "another robot: 8 joints and 8 actuators, the task's 12 and 12"),
-    ("Hopper", 2, {"xml": _os.path.join(_envs.GYM_ASSETS, "walker2d_v5.xml")}, "another robot: 9 joints"),
-    ("Pusher-v5", 2, {"frame_skip": 0}, "Gymnasium refuses .*ZeroDivisionError"),
-    ("Pusher-v5", 2, {"reward_dist_weight": "abc"}, "Gymnasium refuses .*TypeError"),  # fails at the first step
-    ("Pusher-v5", 2, {"render_mode": "human"}, "render_mode is not for training"),
-    ("Hopper", 0, {}, "num_envs must be an integer >= 1, got 0"),
-    ("Hopper", 2.0, {}, "num_envs must be an integer"),
-    ("Hopper", True, {}, "num_envs must be an integer"),
-    ("Hopper", 2, {"seed": -1}, "seed must be an integer >= 0"),
-    ("Hopper", 2, {"device": "gpu0"}, "'gpu0' is not a torch device"),
-    ("InvertedPendulum-v5", 2, {"reset_noise": 0.1}, "unknown keyword reset_noise; valid: .*reset_noise_scale"),
-    ("Ant-v5", 2, {"terminate_when_unhealthy": "false"}, "terminate_when_unhealthy must be true or false"),
-    ("NoSuchEnv-v0", 2, {}, "unknown env 'NoSuchEnv-v0'"),
-]
-
-
-@pytest.mark.parametrize("name, num_envs, kwargs, match", BAD_MAKE)
-def test_envs_make_refuses_bad_arguments(name, num_envs, kwargs, match):
-    with pytest.raises(ValueError, match=match) as e:
-        _envs.check_make(name, num_envs, **kwargs)
-    assert "\n" not in str(e.value)
-    with pytest.raises(ValueError, match=match):
-        _envs.make(name, num_envs, **kwargs)
-
-
 def test_envs_xml_option_takes_the_same_robot_and_names_the_first_joint_that_differs(tmp_path):
-    text = open(_envs.Hopper.xml).read()
+    text = open(envs.Hopper.xml).read()
     (tmp_path / "same.xml").write_text(text.replace('rgba="0.8 0.6 0.4 1"', 'rgba="0.1 0.6 0.4 1"'))
     (tmp_path / "renamed.xml").write_text(text.replace('"leg_joint"', '"knee"'))  # the joint and its motor
-    assert _envs.check_make("Hopper", 2, xml=str(tmp_path / "same.xml")) is None
+    assert envs.check_make("Hopper", 2, xml=str(tmp_path / "same.xml")) is None
     with pytest.raises(ValueError, match="another robot: joint 'knee' where the task has 'leg_joint'"):
-        _envs.check_make("Hopper", 2, xml=str(tmp_path / "renamed.xml"))
+        envs.check_make("Hopper", 2, xml=str(tmp_path / "renamed.xml"))
 
 
 def test_envs_make_takes_task_settings_as_options():
-    env = _envs.make("Hopper", 2, ctrl_cost_weight=0, healthy_z_range=[0.5, 3], max_episode_steps=7)
+    env = envs.make("Hopper", 2, ctrl_cost_weight=0, healthy_z_range=[0.5, 3], max_episode_steps=7)
     assert (env.ctrl_cost_weight, env.healthy_z_range, env.max_episode_steps) == (0.0, (0.5, 3.0), 7)
-    assert _envs.Hopper.ctrl_cost_weight == 1e-3  # an option sets the instance, not the class
+    assert envs.Hopper.ctrl_cost_weight == 1e-3  # an option sets the instance, not the class
     env.reset()
     for _ in range(7):
         *_, truncated, info = env.step(torch.ones(2, 3))
@@ -1107,7 +1035,7 @@ def test_envs_make_takes_task_settings_as_options():
 
 @pytest.mark.parametrize("name", ["Hopper", "Go2", "InvertedPendulum-v5"])
 def test_envs_use_after_close_raises_instead_of_crashing(name):
-    env = _envs.make(name, 2)
+    env = envs.make(name, 2)
     builtin = not name.endswith("-v5")
     state = [env.qpos.copy(), env.qvel.copy()] if builtin else [np.zeros((2, 2))] * 2
     env.reset()
@@ -1125,7 +1053,7 @@ def test_envs_use_after_close_raises_instead_of_crashing(name):
 
 
 def test_envs_unstable_simulation_is_reset_and_counted():
-    env = _envs.make("Hopper", 2)
+    env = envs.make("Hopper", 2)
     last = env.reset()
     env.qvel[0, 3] = 1e12  # beyond MuJoCo's mjMAXVAL: the next step finds the simulation diverged
     obs, reward, terminated, truncated, info = env.step(torch.zeros(2, 3))
@@ -1140,7 +1068,7 @@ def test_envs_unstable_simulation_is_reset_and_counted():
 
 
 def test_envs_gymnasium_fallback():
-    env = _envs.make("InvertedPendulum-v5", 3, seed=0)
+    env = envs.make("InvertedPendulum-v5", 3, seed=0)
     obs = env.reset()
     assert obs.shape == (3, env.obs_dim) and env.act_dim == 1 and env.max_episode_steps == 1000
     ended = 0
@@ -1155,49 +1083,23 @@ def test_envs_gymnasium_fallback():
     assert ended > 0
     qpos = torch.zeros(3, 2)
     torch.testing.assert_close(env.set_state(qpos, torch.zeros(3, 2)), torch.zeros(3, 4))
-    pusher = _envs.make("Pusher-v5", 2)
+    pusher = envs.make("Pusher-v5", 2)
     assert pusher.step(torch.zeros(2, pusher.act_dim))[0].shape == (2, pusher.obs_dim)
 
 
-def test_envs_bench_counts_its_steps_and_its_limit_runs_the_same_physics():
-    _sys.path.insert(0, _os.path.join(ROOT, "results"))
-    import env_bench
-    rows = env_bench.bench("Hopper", 8, steps=4, gym_envs=2, threads=2, rounds=2)
-    assert [(r["envs"], r["env_steps"]) for r in rows] == [(8, 32), (8, 32), (2, 8)]  # 4 batched steps of 8 envs
-    # The rollout "limit" is only a limit if it runs the same physics: same states, step by step.
-    env = _envs.make("Ant", 4, seed=0, num_threads=1)
-    env.reset()
-    step, pool = env_bench.rollout_limit(env, threads=2)
-    rng = np.random.default_rng(0)
-    for _ in range(5):
-        ctrl = rng.uniform(*env.model.actuator_ctrlrange.T, (4, env.model.nu))
-        limit = step(ctrl).copy()
-        env.physics_step(ctrl)
-        np.testing.assert_allclose(env_bench.rollout_state(env), limit, rtol=0, atol=1e-12)
-    pool.close()
-
-# ===================================================================== envs.py (Go2)
-
-import json as _gjson
-import os as _gos
-
-import envs as _genvs
-import mujoco as _gmj
-
-_GO2_DIR = _gos.path.join(_gos.path.dirname(_gos.path.abspath(__file__)), "assets", "go2")
-_GO2_LEGS = ("FL", "FR", "RL", "RR")
-
+# ===================================================================== envs.py: Go2
 
 def _go2_make(name="Go2", n=4, **kw):
-    return _genvs.TASKS[name](n, seed=0, **{"noise": False, "randomize": False, **kw})
+    """A Go2 task without sensor noise or randomisation unless kw turns them on."""
+    return envs.make(name, n, seed=0, **{"noise": False, "randomize": False, **kw})
 
 
 def test_go2_model_matches_facts():
-    m = _gmj.MjModel.from_xml_path(_gos.path.join(_GO2_DIR, "scene.xml"))
+    m = mujoco.MjModel.from_xml_path(str(GO2_DIR / "scene.xml"))
     assert m.opt.timestep == 0.005 and m.nq == 19 and m.nu == 12
     assert abs(m.body_subtreemass[m.body("base").id] - 15.206) < 0.01  # Menagerie link masses
-    joints = [f"{l}_{p}_joint" for l in _GO2_LEGS for p in ("hip", "thigh", "calf")]
-    assert [m.joint(i + 1).name for i in range(12)] == joints == _genvs.GO2_JOINTS
+    joints = [f"{l}_{p}_joint" for l in GO2_LEGS for p in ("hip", "thigh", "calf")]
+    assert [m.joint(i + 1).name for i in range(12)] == joints == envs.GO2_JOINTS
     assert [m.actuator(i).name for i in range(12)] == [j[:-6] for j in joints]
     assert all(m.actuator(i).trnid[0] == m.joint(joints[i]).id for i in range(12))
     ranges = {"hip": (-1.0472, 1.0472), "front_thigh": (-1.5708, 3.4907), "rear_thigh": (-0.5236, 4.5379),
@@ -1211,19 +1113,19 @@ def test_go2_model_matches_facts():
     for s in ("imu_gyro", "imu_quat"):
         assert m.sensor(s).objid[0] == m.site("imu").id
     np.testing.assert_allclose(m.site("imu").pos, [-0.02557, 0, 0.04232])
-    np.testing.assert_allclose(m.key("home").qpos[7:], _genvs.GO2_DEFAULT_Q)
-    assert not any(m.geom(i).type == _gmj.mjtGeom.mjGEOM_MESH for i in range(m.ngeom))
+    np.testing.assert_allclose(m.key("home").qpos[7:], envs.GO2_DEFAULT_Q)
+    assert not any(m.geom(i).type == mujoco.mjtGeom.mjGEOM_MESH for i in range(m.ngeom))
 
 
 def test_go2_stands_at_home_with_pd():
     # The deploy loop's law on the bare model: torque motors, numpy PD at 200 Hz holding the default pose.
-    m = _gmj.MjModel.from_xml_path(_gos.path.join(_GO2_DIR, "scene.xml"))
-    d = _gmj.MjData(m)
-    _gmj.mj_resetDataKeyframe(m, d, m.key("home").id)
+    m = mujoco.MjModel.from_xml_path(str(GO2_DIR / "scene.xml"))
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
     limit, z = m.actuator_ctrlrange[:, 1], []
     for _ in range(400):
-        d.ctrl[:] = np.clip(20.0 * (_genvs.GO2_DEFAULT_Q - d.qpos[7:]) - 0.5 * d.qvel[6:], -limit, limit)
-        _gmj.mj_step(m, d)
+        d.ctrl[:] = np.clip(20.0 * (envs.GO2_DEFAULT_Q - d.qpos[7:]) - 0.5 * d.qvel[6:], -limit, limit)
+        mujoco.mj_step(m, d)
         z.append(d.qpos[2])
     z = np.array(z)
     # kp 20 lets the knees give 0.3 rad under the robot's weight, so the base sinks ~7 cm in the first
@@ -1231,7 +1133,7 @@ def test_go2_stands_at_home_with_pd():
     assert z.min() > 0.22 and np.ptp(z[200:]) < 0.02
     assert d.qpos[3] > 0.999
     touching = {m.geom(c.geom2).name for c in d.contact[:d.ncon]} | {m.geom(c.geom1).name for c in d.contact[:d.ncon]}
-    assert touching == {"floor"} | {f"{l}_foot" for l in _GO2_LEGS}
+    assert touching == {"floor"} | {f"{l}_foot" for l in GO2_LEGS}
 
 
 def test_go2_pd_is_the_training_law():
@@ -1245,25 +1147,25 @@ def test_go2_pd_is_the_training_law():
     action = rng.normal(0, 5, (4, 12))
     env.params["latency"][:] = [0.0, 0.2, 0.7, 1.0]  # one substep: the new target waits it out from 0.5 on
     env.physics_step(action)
-    target = _genvs.GO2_DEFAULT_Q + 0.25 * action
-    target[2:] = _genvs.GO2_DEFAULT_Q  # still the target of the reset
+    target = envs.GO2_DEFAULT_Q + 0.25 * action
+    target[2:] = envs.GO2_DEFAULT_Q  # still the target of the reset
     p = {k: v[:, None] for k, v in env.params.items()}
     tau = p["motor_strength"] * (20.0 * p["kp_factor"] * (target - qpos[:, 7:]) - 0.5 * p["kd_factor"] * qvel[:, 6:])
     np.testing.assert_allclose(env.tau, np.clip(tau, -env.torque_limits, env.torque_limits), atol=1e-9)
     assert (np.abs(env.tau) == env.torque_limits).any()  # clipping exercised
     assert min(np.ptp(env.params[k]) for k in ("motor_strength", "kp_factor", "kd_factor")) > 0.01
-    np.testing.assert_array_equal(env.target, _genvs.GO2_DEFAULT_Q + 0.25 * action)  # in force from the next step
+    np.testing.assert_array_equal(env.target, envs.GO2_DEFAULT_Q + 0.25 * action)  # in force from the next step
 
 
 def test_go2_dims_and_metadata():
     env = _go2_make()
-    assert (env.obs_dim, env.act_dim, env.critic_obs_dim) == (45, 12, 45 + 3 + 4 + len(_genvs.GO2_RANDOMIZATION))
+    assert (env.obs_dim, env.act_dim, env.critic_obs_dim) == (45, 12, 45 + 3 + 4 + len(envs.GO2_RANDOMIZATION))
     assert env.max_episode_steps == 1000 and env.dt == 0.02
     assert torch.all(env.action_low == -100) and torch.all(env.action_high == 100)
     obs = env.reset()
     assert obs.shape == (4, 45) and env.critic_obs().shape == (4, env.critic_obs_dim)
-    meta = _gjson.loads(_gjson.dumps(env.export_metadata()))
-    assert meta["joint_names"] == _genvs.GO2_JOINTS and meta["robot"] == "go2"
+    meta = json.loads(json.dumps(env.export_metadata()))
+    assert meta["joint_names"] == envs.GO2_JOINTS and meta["robot"] == "go2"
     assert [t["name"] for t in meta["obs_terms"]] == ["base_ang_vel", "projected_gravity", "command",
                                                       "joint_pos", "joint_vel", "last_action"]
     assert sum(t["dim"] for t in meta["obs_terms"]) == 45
@@ -1305,9 +1207,9 @@ def test_go2_rewards_finite_and_termination():
     assert env.terminated().all()
 
 
-def _go2_model_with(params, xml=_gos.path.join(_GO2_DIR, "scene.xml")):
+def _go2_model_with(params, xml=str(GO2_DIR / "scene.xml")):
     """A plain MjModel carrying one env's GO2_RANDOMIZATION draw, written by hand from the table's meaning."""
-    m = _gmj.MjModel.from_xml_path(xml)
+    m = mujoco.MjModel.from_xml_path(xml)
     base = m.body("base").id
     m.dof_damping[6:], m.dof_frictionloss[6:], m.dof_armature[6:] = (params[k] for k in
                                                                      ("joint_damping", "joint_friction", "armature"))
@@ -1315,10 +1217,10 @@ def _go2_model_with(params, xml=_gos.path.join(_GO2_DIR, "scene.xml")):
     m.body_mass[base] += params["added_mass"]
     m.body_ipos[base] += [params["com_x"], params["com_y"], params["com_z"]]
     m.opt.impratio = 10 ** params["log10_impratio"]
-    m.opt.cone = _gmj.mjtCone.mjCONE_ELLIPTIC if params["elliptic_cone"] > 0.5 else _gmj.mjtCone.mjCONE_PYRAMIDAL
+    m.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC if params["elliptic_cone"] > 0.5 else mujoco.mjtCone.mjCONE_PYRAMIDAL
     s = params["contact_softness"]  # from the default solimp (0.9, 0.95, 0.001) to Menagerie's feet' (0.015, 1, 0.022)
     m.geom_solimp[:, :3] = [0.9 - 0.885 * s, 0.95 + 0.05 * s, 0.001 + 0.021 * s]
-    _gmj.mj_setConst(m, _gmj.MjData(m))
+    mujoco.mj_setConst(m, mujoco.MjData(m))
     return m
 
 
@@ -1327,9 +1229,9 @@ def _go2_step_matches(env, models):
     before = [(env.qpos[i].copy(), env.qvel[i].copy()) for i in range(env.num_envs)]
     env.step(torch.randn(env.num_envs, 12))
     for i, m in enumerate(models):
-        d = _gmj.MjData(m)
+        d = mujoco.MjData(m)
         d.qpos[:], d.qvel[:], d.ctrl[:] = *before[i], env.tau[i]
-        _gmj.mj_step(m, d)
+        mujoco.mj_step(m, d)
         np.testing.assert_allclose(env.qpos[i], d.qpos, rtol=0, atol=1e-12)
 
 
@@ -1337,10 +1239,10 @@ def test_go2_randomisation_changes_the_simulated_model_within_its_ranges():
     rand = _go2_make("Go2", 16, randomize=True, noise=True, frame_skip=1)
     rand.reset()
     first = {k: v.copy() for k, v in rand.params.items()}
-    for k, (low, high) in _genvs.GO2_RANDOMIZATION.items():
+    for k, (low, high) in envs.GO2_RANDOMIZATION.items():
         v = rand.params[k]
         assert np.all((v >= low) & (v <= high)) and np.ptp(v) > 0.3 * (high - low), k
-    assert 0 < np.mean(rand.opt_cone == _gmj.mjtCone.mjCONE_ELLIPTIC) < 1
+    assert 0 < np.mean(rand.opt_cone == mujoco.mjtCone.mjCONE_ELLIPTIC) < 1
     assert rand.opt_impratio.min() < 3 and rand.opt_impratio.max() > 30
     # The batch simulates each env with its own draw: the same substep as a model carrying that draw.
     _go2_step_matches(rand, [_go2_model_with({k: v[i] for k, v in first.items()}) for i in range(16)])
@@ -1356,9 +1258,9 @@ def test_go2_randomisation_changes_the_simulated_model_within_its_ranges():
     nominal = {"joint_damping": 0.01, "joint_friction": 0.0, "armature": 0.01, "friction": 1.0, "kp_factor": 1.0,
                "kd_factor": 1.0, "motor_strength": 1.0, "log10_impratio": 1.0, "elliptic_cone": 0.0,
                "contact_softness": 0.0}
-    assert all(np.all(plain.params[k] == nominal.get(k, 0.0)) for k in _genvs.GO2_RANDOMIZATION)
-    assert not hasattr(plain, "dof_damping") and (m.opt.impratio, m.opt.cone) == (10, _gmj.mjtCone.mjCONE_PYRAMIDAL)
-    _go2_step_matches(plain, [_gmj.MjModel.from_xml_path(plain.xml)] * 4)
+    assert all(np.all(plain.params[k] == nominal.get(k, 0.0)) for k in envs.GO2_RANDOMIZATION)
+    assert not hasattr(plain, "dof_damping") and (m.opt.impratio, m.opt.cone) == (10, mujoco.mjtCone.mjCONE_PYRAMIDAL)
+    _go2_step_matches(plain, [mujoco.MjModel.from_xml_path(plain.xml)] * 4)
     pushed = _go2_make("Go2", 4, randomize=True, push_interval_steps=2)
     pushed.reset()
     pushed.step(torch.zeros(4, 12))
@@ -1368,7 +1270,7 @@ def test_go2_randomisation_changes_the_simulated_model_within_its_ranges():
 
 
 def test_go2_corner_draws_put_every_quantity_at_an_end_of_its_range():
-    ranges = _genvs.GO2_RANDOMIZATION
+    ranges = envs.GO2_RANDOMIZATION
     at_end = lambda env, k: np.isin(env.params[k], ranges[k])  # noqa: E731
     corners = _go2_make("Go2", 64, randomize=True, randomize_corner_prob=1.0, frame_skip=1)
     corners.reset()
@@ -1388,7 +1290,6 @@ def test_go2_corner_draws_put_every_quantity_at_an_end_of_its_range():
 
 
 def test_go2_history_frames_are_the_observations_the_policy_saw():
-    import envs
     env = envs.make("Go2", num_envs=6, seed=0, history=3, max_episode_steps=4)  # noise on, resets at step 4
     obs = env.reset().numpy()
     assert obs.shape == (6, 135) and env.export_metadata()["obs_history"] == 3
@@ -1410,7 +1311,6 @@ def test_go2_history_frames_are_the_observations_the_policy_saw():
 
 
 def test_go2_mirror_maps_are_the_mirrored_robots_observation_and_action():
-    import envs
     # gait clock at 1 Hz: half a cycle is 25 control steps, so the mirrored robot's clock can be set exactly
     env = envs.make("Go2", num_envs=2, seed=0, randomize=False, noise=False, history=3, gait_frequency=1.0)
     env.reset()
@@ -1441,33 +1341,6 @@ def test_go2_mirror_maps_are_the_mirrored_robots_observation_and_action():
     np.testing.assert_allclose(obs[1], obs[0][index] * sign, atol=5e-3)
     assert np.abs(obs[1] - obs[0]).max() > 0.1  # not trivially: the two robots do differ
     env.close()
-
-
-@pytest.mark.parametrize("symmetry, epochs, seeds, bound", [
-    ({"mirror_coef": 100.0}, 10, (1,), 0.6),  # measured: 0.64-0.68 against 1.55
-    # a weaker pull, through the advantages, that varies by seed (0.62-0.97 of plain on seeds 1-20, mean 0.77, AMD
-    # EPYC): the mean of three seeds, whose spread (~0.05) puts 0.9 ~2.6 spreads away on a CPU whose other float
-    # rounding draws other trajectories
-    ({"mirror_augment": True}, 30, (1, 2, 3), 0.9)])
-def test_mirror_loss_and_augmentation_make_the_actor_symmetric(tmp_path, symmetry, epochs, seeds, bound):
-    import envs
-    env = envs.make("Go2", num_envs=64, seed=3, history=2)
-    index, sign, a_index, a_sign = (torch.as_tensor(m) for m in env.mirror_maps())
-    obs = env.reset()
-    for _ in range(5):
-        obs, *_ = env.step(torch.randn(64, 12) * 0.3)
-    asym = {"plain": 0.0, "symmetric": 0.0}  # mean |mu(M s) - M mu(s)| / mean |mu(s)| on states no run trained on
-    for seed in seeds:
-        for name, kw in (("plain", {}), ("symmetric", symmetry)):
-            run = tmp_path / f"{name}{seed}"
-            fc.train(_tiny_args(run, env="Go2", env_kwargs='{"history": 2}', num_envs=8, num_steps=16, seed=seed,
-                                update_epochs=epochs, learning_rate=3e-3, max_grad_norm=100.0, **kw), quiet=True)
-            policy = torch.jit.load(str(run / "policy.pt"))
-            with torch.no_grad():
-                mu = policy(obs)
-                asym[name] += ((policy(obs[:, index] * sign.float()) - mu[:, a_index] * a_sign.float()).abs().mean()
-                               / mu.abs().mean()).item() / len(seeds)
-    assert asym["symmetric"] < bound * asym["plain"], asym
 
 
 def test_go2_feet_air_time_pays_air_time_past_its_target_at_each_touchdown():
@@ -1515,7 +1388,7 @@ def test_go2_gait_clock_is_observed_and_scores_the_feet_against_its_trot(hold):
                                        atol=1e-6)
             contact, height = env.foot_contacts[i], env.foot_height[i]
             # a foot's height: its sphere's lowest point above the step under it; in contact, on the ground
-            feet = np.stack([env.sensor(f"{leg}_foot_pos")[i] for leg in _GO2_LEGS])
+            feet = np.stack([env.sensor(f"{leg}_foot_pos")[i] for leg in GO2_LEGS])
             np.testing.assert_allclose(height, feet[:, 2] - env.foot_radius - env.terrain_height(feet[:, :2]))
             assert np.all(height[contact] < 0.01)
             match, cost = 0.0, 0.0
@@ -1560,7 +1433,7 @@ def test_go2_heading_command_steers_to_the_drawn_heading():
         env.step(torch.randn(64, 12) * 0.3)
         R = np.zeros((64, 9))
         for i, q in enumerate(env.base_quat):
-            _gmj.mju_quat2Mat(R[i], q)
+            mujoco.mju_quat2Mat(R[i], q)
         yaw = np.arctan2(R[:, 3], R[:, 0])  # heading of the body x axis in the world
         error = np.angle(np.exp(1j * (env.heading - yaw)))
         s = env.steering
@@ -1592,12 +1465,12 @@ def test_go2_curriculum_state_resumes_the_levels_and_ignores_other_keys():
 
 
 def test_go2_stairs_builds_and_steps():
-    with open(_gos.path.join(_GO2_DIR, "scene_stairs.xml")) as f:
-        assert f.read() == _genvs.go2_stairs_xml()
+    with open(str(GO2_DIR / "scene_stairs.xml")) as f:
+        assert f.read() == envs.go2_stairs_xml()
     env = _go2_make("Go2Stairs", 4, randomize=True, noise=True)
-    assert env.obs_dim == 45 and env.critic_obs_dim == 45 + 7 + len(_genvs.GO2_RANDOMIZATION) + 35
+    assert env.obs_dim == 45 and env.critic_obs_dim == 45 + 7 + len(envs.GO2_RANDOMIZATION) + 35
     env.reset()
-    np.testing.assert_allclose(env.qpos[:, 0], env.level * _genvs.STAIRS_TILE)
+    np.testing.assert_allclose(env.qpos[:, 0], env.level * envs.STAIRS_TILE)
     assert np.all(_go2_make("Go2Stairs", 4, init_max_level=0).level == 0)
     high = _go2_make("Go2Stairs", 64, init_min_level=6, init_max_level=9).level
     assert high.min() == 6 and high.max() == 9
@@ -1605,34 +1478,34 @@ def test_go2_stairs_builds_and_steps():
         obs, r, term, trunc, info = env.step(torch.randn(4, 12) * 0.3)
         assert torch.isfinite(env.critic_obs()).all()
     # The rasterised height map agrees with ray casts down onto the generated boxes.
-    m, d = env.model, _gmj.MjData(env.model)
-    _gmj.mj_forward(m, d)
+    m, d = env.model, mujoco.MjData(env.model)
+    mujoco.mj_forward(m, d)
     for x, y in np.random.default_rng(0).uniform([-3, -8], [57, 8], (200, 2)):
-        dist = _gmj.mj_ray(m, d, np.array([x, y, 3.0]), np.array([0, 0, -1.0]), None, 1, -1, np.zeros(1, np.int32))
+        dist = mujoco.mj_ray(m, d, np.array([x, y, 3.0]), np.array([0, 0, -1.0]), None, 1, -1, np.zeros(1, np.int32))
         assert abs(3.0 - dist - env.terrain_height(np.array([x, y]))) < 1e-6
     # Curriculum: walking out of the pit moves an env up a level.
     level = env.level.copy()
     env.qpos[:, 0] += 3.0
     env.ep_length[:] = 500
     env._reset_rows(np.arange(4))
-    assert np.all((env.level == level + 1) | (level == _genvs.STAIRS_LEVELS - 1))
+    assert np.all((env.level == level + 1) | (level == envs.STAIRS_LEVELS - 1))
     # Without it (legged_gym terrain.curriculum False) every env stays on the level it was drawn on.
     fixed = _go2_make("Go2Stairs", 64, curriculum=False, init_max_level=9)
     level = fixed.level.copy()
     assert level.min() == 0 and level.max() == 9
     for moved in (3.0, 0.0):  # out of the pit (up, with the curriculum), and standing (down)
-        fixed.qpos[:, 0] = level * _genvs.STAIRS_TILE + moved
+        fixed.qpos[:, 0] = level * envs.STAIRS_TILE + moved
         fixed.ep_length[:] = 500
         fixed._reset_rows(np.arange(64))
         np.testing.assert_array_equal(fixed.level, level)
-    assert env.metrics() == {"terrain_level": env.level.mean(), "stairs_rise": _genvs.STAIRS_RISE[env.level].mean()}
+    assert env.metrics() == {"terrain_level": env.level.mean(), "stairs_rise": envs.STAIRS_RISE[env.level].mean()}
     assert env.step(torch.zeros(4, 12))[-1]["metrics"]["terrain_level"] == env.level.mean()
 
 
 def test_go2_clutter_builds_steps_and_its_heights_are_the_obstacles():
     env = _go2_make("Go2Clutter", 4, randomize=True, noise=True)
-    n_obst = sum(count for _, count, *_ in _genvs.GO2_CLUTTER)
-    assert env.obs_dim == 45 and env.critic_obs_dim == 45 + 7 + len(_genvs.GO2_RANDOMIZATION) + 35
+    n_obst = sum(count for _, count, *_ in envs.GO2_CLUTTER)
+    assert env.obs_dim == 45 and env.critic_obs_dim == 45 + 7 + len(envs.GO2_RANDOMIZATION) + 35
     assert 2 * env.obstacle_radius.max() <= 0.04 + 1e-9 and len(env.obstacle_mocap) == n_obst
     env.reset()
     xy = env.obstacles_xy().copy()
@@ -1648,19 +1521,19 @@ def test_go2_clutter_builds_steps_and_its_heights_are_the_obstacles():
     env._reset_rows(np.arange(4))
     assert not np.allclose(env.obstacles_xy(), xy)
     # Heights equal ray casts onto the obstacles; near the robot (the critic's grid) the 12 nearest suffice.
-    m, d, rng = env.model, _gmj.MjData(env.model), np.random.default_rng(0)
+    m, d, rng = env.model, mujoco.MjData(env.model), np.random.default_rng(0)
     d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = env.qpos[0], env.mocap_pos[0], env.mocap_quat[0]
     d.qpos[2] = 5.0  # the robot out of the rays' way
-    _gmj.mj_forward(m, d)
+    mujoco.mj_forward(m, d)
     pts = env.obstacles_xy()[0][rng.integers(0, n_obst, 200)] + rng.normal(0, 0.02, (200, 2))
     h = env.terrain_height(np.broadcast_to(pts, (4,) + pts.shape).copy(), nearest=n_obst)[0]
     gid = np.zeros(1, np.int32)
     for (x, y), height in zip(pts, h):
-        ray = _gmj.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
+        ray = mujoco.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
         assert abs(1.0 - ray - height) < 1e-9
     assert (h > 0).sum() > 50 and h.max() <= 0.04 + 1e-9
-    grid = env.qpos[:, None, :2] + rng.uniform(-0.9, 0.9, (4, 500, 2))
-    np.testing.assert_array_equal(env.terrain_height(grid), env.terrain_height(grid, nearest=n_obst))
+    near = env.qpos[:, None, :2] + rng.uniform(-0.9, 0.9, (4, 500, 2))
+    np.testing.assert_array_equal(env.terrain_height(near), env.terrain_height(near, nearest=n_obst))
 
 
 def test_go2_clutter_curriculum_sinks_obstacles_by_level_and_moves_levels_by_the_path_covered():
@@ -1671,14 +1544,14 @@ def test_go2_clutter_curriculum_sinks_obstacles_by_level_and_moves_levels_by_the
     r, z = env.obstacle_radius, env.mocap_pos[:, env.obstacle_mocap, 2]
     np.testing.assert_allclose(z + r, 2 * r * (env.level[:, None] + 1) / 4)  # tops at (level + 1) / 4 of 2 r
     # Heights equal ray casts onto the floor and the sunk obstacles (level 0: a quarter of each stands out).
-    m, d, rng = env.model, _gmj.MjData(env.model), np.random.default_rng(1)
+    m, d, rng = env.model, mujoco.MjData(env.model), np.random.default_rng(1)
     d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = env.qpos[0], env.mocap_pos[0], env.mocap_quat[0]
     d.qpos[2] = 5.0
-    _gmj.mj_forward(m, d)
+    mujoco.mj_forward(m, d)
     pts = env.obstacles_xy()[0][rng.integers(0, len(r), 200)] + rng.normal(0, 0.02, (200, 2))
     h = env.terrain_height(np.broadcast_to(pts, (4,) + pts.shape).copy(), nearest=len(r))[0]
     for (x, y), height in zip(pts, h):
-        ray = _gmj.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0, 0, -1.0]), None, 1, -1, np.zeros(1, np.int32))
+        ray = mujoco.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0, 0, -1.0]), None, 1, -1, np.zeros(1, np.int32))
         assert abs(1.0 - ray - height) < 1e-9
     assert (h > 0).sum() > 30 and h.max() <= 0.25 * 0.04 + 1e-9
     # Up past 60 % of a whole episode's commanded path, down below 30 %, from above the top to a random level.
@@ -1696,56 +1569,27 @@ def test_go2_clutter_curriculum_sinks_obstacles_by_level_and_moves_levels_by_the
 
 
 # ===================================================================== go2_deploy.py
-import functools as _dfunctools
-import json as _dj
-import pathlib as _dpath
 
-import mujoco as _dmj
-
-import flowcritic as _dfc
-import go2_deploy
-
-_DROOT = _dpath.Path(__file__).resolve().parent
-_DEPLOY = str(_DROOT / "go2_deploy.py")
-_sys.path.insert(0, str(_DROOT / "results"))
-import go2_eval  # noqa: E402  (results/go2_eval.py, the evaluation harness around go2_deploy's loop)
-
-
-def _go2_task():
-    import envs
-    return getattr(envs, "TASKS", {}).get("Go2")
-
-
-@_dfunctools.cache
+@functools.cache
 def _go2_export_metadata():
-    """The Go2 env's export metadata once envs.py has the task, else the contract's fields."""
-    if _go2_task() is not None:
-        import envs
-        return _dj.dumps(envs.make("Go2", num_envs=1, seed=0).export_metadata())
-    return _dj.dumps({
-        "robot": "go2", "joint_names": go2_deploy.GO2_JOINTS,
-        "default_joint_pos": [0.1, 0.8, -1.5, -0.1, 0.8, -1.5, 0.1, 1.0, -1.5, -0.1, 1.0, -1.5],
-        "kp": 20.0, "kd": 0.5, "torque_limits": [23.7, 23.7, 35.55] * 4, "action_scale": 0.25,
-        "action_clip": 100.0, "control_dt": 0.02, "sim_dt": 0.005,
-        "obs_terms": [{"name": n, "dim": d, "scale": s} for n, d, s in [
-            ("base_ang_vel", 3, [0.25] * 3), ("projected_gravity", 3, [1.0] * 3), ("command", 3, [2.0, 2.0, 0.25]),
-            ("joint_pos", 12, [1.0] * 12), ("joint_vel", 12, [0.05] * 12), ("last_action", 12, [1.0] * 12)]]})
+    """The Go2 task's export metadata, as JSON (each caller decodes its own copy)."""
+    return json.dumps(envs.make("Go2", num_envs=1, seed=0).export_metadata())
 
 
 def _go2_metadata(obs_dim=45, history=1):
     return {"format": "flowcritic-policy/1", "env": "Go2", "critic": "flow", "obs_dim": obs_dim, "act_dim": 12,
             "action_low": [-100.0] * 12, "action_high": [100.0] * 12, "global_step": 0,
-            **_dj.loads(_go2_export_metadata()), "obs_history": history}
+            **json.loads(_go2_export_metadata()), "obs_history": history}
 
 
 def _untrained_policy(path, net_obs_dim=45, meta_obs_dim=45, out_gain=1.0, history=1, **meta):
     """An exported policy as flowcritic.py writes it; out_gain scales the last layer (1: near-zero actions);
     meta overrides metadata fields."""
     torch.manual_seed(0)
-    actor = _dfc.Actor(net_obs_dim, 12, (64, 64))
+    actor = fc.Actor(net_obs_dim, 12, (64, 64))
     with torch.no_grad():
         actor.mean[-1].weight.mul_(out_gain)
-    _dfc.export_policy(str(path), actor, _dfc.Normalizer(net_obs_dim), {**_go2_metadata(meta_obs_dim, history), **meta})
+    fc.export_policy(str(path), actor, fc.Normalizer(net_obs_dim), {**_go2_metadata(meta_obs_dim, history), **meta})
     return str(path)
 
 
@@ -1753,32 +1597,25 @@ def _random_go2_state(model, rng):
     """A tilted, yawed, moving Go2: any frame or ordering mix-up shows in the observation."""
     qpos, qvel = model.qpos0.copy(), rng.normal(size=model.nv)
     yaw, tilt = rng.uniform(-np.pi, np.pi), np.array([1.0, 0.15, -0.1, 0.0]) / np.linalg.norm([1.0, 0.15, -0.1])
-    _dmj.mju_mulQuat(qpos[3:7], np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]), tilt)
+    mujoco.mju_mulQuat(qpos[3:7], np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]), tilt)
     qpos[2] = 0.3
     qpos[7:] = np.array(_go2_metadata()["default_joint_pos"]) + rng.normal(size=12) * 0.2
     return qpos, qvel
 
 
 def _deploy_obs(model, qpos, qvel, meta, command, last_action, t=0.0):
-    data = _dmj.MjData(model)
+    data = mujoco.MjData(model)
     data.qpos[:], data.qvel[:] = qpos, qvel
-    _dmj.mj_forward(model, data)
+    mujoco.mj_forward(model, data)
     robot = go2_deploy.Go2(model, meta["torque_limits"])
     gyro, quat = robot.imu(data)
     q, qdot = robot.encoders(data)
     return go2_deploy.observation(meta, gyro, quat, command, q, qdot, last_action, t)
 
 
-def _go2_env_without_noise(randomize=True, name="Go2", **kw):
-    if _go2_task() is None:
-        pytest.skip("envs.py has no Go2 task yet")
-    import envs
-    return envs.make(name, num_envs=1, seed=0, noise=False, randomize=randomize, **kw)
-
-
 @pytest.mark.parametrize("name,clock", [("Go2", 0.0), ("Go2Clutter", 0.0), ("Go2Stairs", 0.0), ("Go2Stairs", 2.5)])
 def test_deploy_observation_equals_training_env_observation(name, clock):
-    env = _go2_env_without_noise(name=name, gait_frequency=clock)
+    env = _go2_make(name, 1, randomize=True, gait_frequency=clock)
     meta = {**_go2_metadata(45 + 2 * bool(clock)), **env.export_metadata()}
     go2_deploy.check_metadata(meta)
     rng = np.random.default_rng(0)
@@ -1801,7 +1638,6 @@ def test_deploy_loop_at_training_rate_reproduces_env_rollout(tmp_path, monkeypat
     """Same policy, start state and command: go2_deploy at the training physics rate (its own sensors,
     observation, frame history, gait clock and PD) follows the training env's rollout (PD inside MuJoCo's
     actuators), and its clock reads as the env's at every control tick."""
-    import envs
     env = envs.make("Go2", num_envs=1, seed=0, noise=False, randomize=False, history=history, gait_frequency=clock)
     dim = env.frame_dim * history  # actions of ~0.1-1 below: it moves
     layout = {k: v for k, v in env.export_metadata().items() if k in ("obs_terms", "gait_frequency")}
@@ -1813,8 +1649,8 @@ def test_deploy_loop_at_training_rate_reproduces_env_rollout(tmp_path, monkeypat
     result = go2_deploy.run(go2_deploy.Args(policy=policy_path, xml=env.xml, cmd=cmd, duration=ticks * 0.02,
                                             physics_hz=round(1 / env.model.opt.timestep)))
     assert not result["fell"]
-    model = _dmj.MjModel.from_xml_path(env.xml)
-    data = _dmj.MjData(model)
+    model = mujoco.MjModel.from_xml_path(env.xml)
+    data = mujoco.MjData(model)
     go2_deploy.Go2(model, meta["torque_limits"]).stand(model, data, np.array(meta["default_joint_pos"]))
     env.reset()
     env.commands[:], env.last_action[:] = cmd, 0.0
@@ -1864,7 +1700,7 @@ def test_deploy_heading_hold_closes_a_heading_loop_on_the_yaw_rate_command(tmp_p
 
 def test_deploy_maps_actuators_and_imu_by_name_not_index(tmp_path):
     """Reversed actuator order and no IMU sensors (free-joint fallback): same torques, same observation."""
-    src = (_DROOT / "assets/go2/go2.xml").read_text()
+    src = (GO2_DIR / "go2.xml").read_text()
     lines = src.splitlines(keepends=True)
     motors = [i for i, line in enumerate(lines) if line.lstrip().startswith("<motor name=")]
     for i, j in zip(motors, reversed(motors)):
@@ -1872,28 +1708,27 @@ def test_deploy_maps_actuators_and_imu_by_name_not_index(tmp_path):
     text = "".join(lines)
     text = text[:text.index("<sensor>")] + text[text.index("</sensor>") + len("</sensor>"):]
     (tmp_path / "go2.xml").write_text(text)
-    (tmp_path / "scene.xml").write_text((_DROOT / "assets/go2/scene.xml").read_text())
-    ref = _dmj.MjModel.from_xml_path(str(_DROOT / "assets/go2/scene.xml"))
-    shuffled = _dmj.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
+    (tmp_path / "scene.xml").write_text((GO2_DIR / "scene.xml").read_text())
+    ref = mujoco.MjModel.from_xml_path(str(GO2_DIR / "scene.xml"))
+    shuffled = mujoco.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
     assert shuffled.nsensor == 0 and shuffled.actuator(0).name == ref.actuator(ref.nu - 1).name
     meta, rng = _go2_metadata(), np.random.default_rng(1)
     qpos, qvel = _random_go2_state(ref, rng)
     command, last_action = np.array([0.5, 0.2, -0.3]), rng.normal(size=12)
     np.testing.assert_allclose(_deploy_obs(shuffled, qpos, qvel, meta, command, last_action),
                                _deploy_obs(ref, qpos, qvel, meta, command, last_action), atol=1e-6)
-    robot, data = go2_deploy.Go2(shuffled, meta["torque_limits"]), _dmj.MjData(shuffled)
+    robot, data = go2_deploy.Go2(shuffled, meta["torque_limits"]), mujoco.MjData(shuffled)
     tau = np.linspace(-5, 5, 12)
     robot.set_torques(data, tau)
-    _dmj.mj_forward(shuffled, data)
+    mujoco.mj_forward(shuffled, data)
     np.testing.assert_allclose(data.qfrc_actuator[robot.dadr], tau, atol=1e-9)
 
 
-def test_deploy_two_second_run_emits_json(tmp_path):
-    policy = _DROOT / "assets/go2/policy.pt"
-    policy = str(policy) if policy.exists() else _untrained_policy(tmp_path / "policy.pt")
-    p = _python(_DEPLOY, "--policy", policy, "--duration", "2")
+def test_deploy_two_second_run_emits_json():
+    policy = str(GO2_DIR / "policy.pt")
+    p = _python(DEPLOY, "--policy", policy, "--duration", "2")
     assert p.returncode == 0, p.stderr
-    out = _dj.loads(p.stdout.strip().splitlines()[-1])
+    out = json.loads(p.stdout.strip().splitlines()[-1])
     assert set(out) == {"fell", "sim_s", "terrain", "segments", "inference_ms_p50", "inference_ms_p99", "overruns",
                         "torque_peak", "torque_at_limit"}
     assert 0 < out["torque_peak"] and 0 <= out["torque_at_limit"] <= 1  # after the first second of the two
@@ -1907,6 +1742,89 @@ def test_deploy_two_second_run_emits_json(tmp_path):
 def _deploy_args(tmp_path, **kw):
     return go2_deploy.Args(policy=_untrained_policy(tmp_path / "policy.pt"), **kw)
 
+
+def test_deploy_terrains_build_and_step(tmp_path):
+    flat = mujoco.MjModel.from_xml_path(str(GO2_DIR / "scene.xml"))
+    for terrain, extra in (("clutter", None), ("stairs", 6)):
+        rise = {"rise": 0.12} if terrain == "stairs" else {}  # --rise is refused off the stairs
+        args = _deploy_args(tmp_path, terrain=terrain, cmd=(0.5, 0.0, 0.0), duration=0.5, **rise)
+        model, step_under = go2_deploy.build_scene(args, seed=1)
+        added = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0][1:]  # after the floor
+        if terrain == "clutter":  # the training task's obstacles: same kinds, sizes and density
+            assert [k[:4] for k in go2_deploy.CLUTTER] == [k[:4] for k in envs.GO2_CLUTTER]
+            assert 100 < len(added) < 160 and 2 * model.geom_rbound[added].min() >= 0.02
+            tops = model.geom_pos[added, 2] + model.geom_size[added, 0]
+            assert tops.max() <= 0.04 + 1e-9 and np.all(np.linalg.norm(model.geom_pos[added, :2], axis=1) > 0.5)
+            assert not np.allclose(go2_deploy.build_scene(args, seed=2)[0].geom_pos[added], model.geom_pos[added])
+        else:
+            assert len(added) == extra and np.isclose(model.geom_pos[added, 2] + model.geom_size[added, 2],
+                                                      0.12 * np.arange(1, 7)).all()
+            first = model.geom_pos[added[0], 0] - model.geom_size[added[0], 0]
+            assert (step_under(first - 0.01, 0), step_under(first + 0.01, 0), step_under(first + 5, 0)) == (0, 1, 6)
+        assert model.nq == flat.nq and model.nu == flat.nu
+        result = go2_deploy.run(args)
+        assert result["terrain"] == terrain and ("steps_climbed" in result) == (terrain == "stairs")
+        assert result["sim_s"] == pytest.approx(0.5)
+
+
+def test_deploy_stairs_fall_height_is_measured_from_the_lowest_tread_under_the_hips(tmp_path):
+    """The fall check's base height on stairs: above the lowest tread under the four hips, not the tread under
+    the base's centre, which with the centre just past a riser reads a walking robot as fallen."""
+    args = _deploy_args(tmp_path, terrain="stairs", rise=0.15, cmd=(0.5, 0.0, 0.0), duration=0.5)
+    model, step_under = go2_deploy.build_scene(args, seed=1)
+    robot, data = go2_deploy.Go2(model, [23.7, 23.7, 35.55] * 4), mujoco.MjData(model)
+    first = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0][1]  # the first step, after the floor
+    riser = model.geom_pos[first, 0] - model.geom_size[first, 0]
+    heights = []
+    for x, yaw in ((riser + 5 * go2_deploy.STAIRS_TREAD + 0.05, 0.0),  # centre over the platform, hind hips tread 5
+                   (riser + 5 * go2_deploy.STAIRS_TREAD + 0.05, np.pi),  # the same facing back: front hips behind
+                   (riser + 5 * go2_deploy.STAIRS_TREAD + 1.0, 0.3),  # all four over the platform
+                   (riser - 0.5, 0.0)):  # before the stairs
+        data.qpos[robot.base_qadr:robot.base_qadr + 7] = [x, 0.0, 1.0, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        mujoco.mj_forward(model, data)
+        heights.append((step_under(x, 0.0), go2_deploy.height_on_stairs(robot, data, step_under, 0.15)))
+    np.testing.assert_allclose(heights, [(6, 1.0 - 5 * 0.15), (6, 1.0 - 5 * 0.15), (6, 1.0 - 6 * 0.15), (0, 1.0)])
+
+
+def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
+    _untrained_policy(tmp_path / "obs48.pt", net_obs_dim=48)  # metadata says 45, the network wants 48
+    _untrained_policy(tmp_path / "meta48.pt", net_obs_dim=48, meta_obs_dim=48)  # obs_dim != sum of obs_terms
+    (tmp_path / "garbage.pt").write_bytes(b"\x00not a policy" * 100)
+    torch.jit.save(torch.jit.script(torch.nn.Linear(45, 12)), str(tmp_path / "nometa.pt"))
+    ant_meta = {"format": "flowcritic-policy/1", "env": "Ant", "obs_dim": 105, "act_dim": 8}
+    fc.export_policy(str(tmp_path / "ant.pt"), fc.Actor(105, 8, (8,)), fc.Normalizer(105), ant_meta)
+    clock_terms = _go2_metadata()["obs_terms"] + [{"name": "gait_clock", "dim": 2, "scale": [1.0, 1.0]}]
+    _untrained_policy(tmp_path / "noclock.pt", 47, 47, obs_terms=clock_terms)  # a clock without its frequency
+    for name, msg in [("obs48.pt", "does not accept observations of size 45"), ("meta48.pt", "obs_dim 48 != 45"),
+                      ("noclock.pt", "gait_clock needs a gait_frequency > 0"),
+                      ("garbage.pt", "not a TorchScript file"), ("nometa.pt", "no readable metadata"),
+                      ("missing.pt", "not found"), ("ant.pt", "trained on 'Ant', not on a Go2 task")]:
+        with pytest.raises(go2_deploy.DeployError, match=msg):
+            go2_deploy.load_policy(str(tmp_path / name))
+    p = _python(DEPLOY, "--policy", str(tmp_path / "obs48.pt"))
+    assert p.returncode != 0 and p.stdout == "", p.stdout
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert p.stderr.startswith("error: policy")
+
+
+def test_deploy_refuses_bad_mjcf(tmp_path):
+    policy = _untrained_policy(tmp_path / "policy.pt")
+    (tmp_path / "broken.xml").write_text("<mujoco><worldbody><geom")
+    (tmp_path / "nojoints.xml").write_text('<mujoco><worldbody><body><freejoint/><geom size="0.1"/></body>'
+                                           '</worldbody></mujoco>')
+    servo = (GO2_DIR / "go2.xml").read_text().replace("<motor name=", '<position kp="20" name=')
+    (tmp_path / "go2.xml").write_text(servo)
+    (tmp_path / "scene.xml").write_text((GO2_DIR / "scene.xml").read_text())
+    for xml, msg in [("broken.xml", "cannot load MJCF"), ("nojoints.xml", "no joint FL_hip_joint"),
+                     ("missing.xml", "cannot load MJCF"), ("scene.xml", "not a torque motor")]:
+        with pytest.raises(go2_deploy.DeployError, match=msg):
+            go2_deploy.run(go2_deploy.Args(policy=policy, xml=str(tmp_path / xml), duration=0.1))
+    p = _python(DEPLOY, "--policy", policy, "--xml", str(tmp_path / "broken.xml"))
+    assert p.returncode != 0 and "Traceback" not in p.stderr
+    assert p.stderr.startswith("error: cannot load MJCF")
+
+
+# ===================================================================== results/go2_eval.py
 
 def _eval_args(tmp_path, **kw):
     return go2_eval.Args(policy=_untrained_policy(tmp_path / "policy.pt"), **kw)
@@ -1944,11 +1862,11 @@ def test_eval_takes_every_deploy_flag_and_runs_the_same_loop(tmp_path, capsys):
 
 def test_deploy_sensor_noise_is_the_training_envs_and_repeats_by_seed(tmp_path):
     for options in ({}, {"gait_frequency": 2.0}):  # the clock's columns are noise-free in both
-        env = _genvs.make("Go2", num_envs=1, **options)
+        env = envs.make("Go2", num_envs=1, **options)
         meta = {**_go2_metadata(), **env.export_metadata()}
         np.testing.assert_allclose(go2_eval.sensor_noise_scale(meta), env.obs_noise, rtol=0, atol=1e-12)
         env.close()
-    policy = str(_DROOT / "assets/go2/policy.pt")  # a walking policy, so that the noise changes its path
+    policy = str(GO2_DIR / "policy.pt")  # a walking policy, so that the noise changes its path
     run = lambda **kw: go2_eval.run(go2_eval.Args(policy=policy, cmd=(0.5, 0.0, 0.0), duration=2.0, **kw))
     a, b, again = (_strip_timing(run(sensor_noise=True, seed=s)) for s in (1, 2, 1))
     clean = _strip_timing(run())
@@ -1960,63 +1878,20 @@ def test_deploy_sensor_noise_is_the_training_envs_and_repeats_by_seed(tmp_path):
         go2_deploy.run(go2_deploy.Args(policy=policy, seed=3))
 
 
-def test_deploy_terrains_build_and_step(tmp_path):
-    flat = _dmj.MjModel.from_xml_path(str(_DROOT / "assets/go2/scene.xml"))
-    for terrain, extra in (("clutter", None), ("stairs", 6)):
-        rise = {"rise": 0.12} if terrain == "stairs" else {}  # --rise is refused off the stairs
-        args = _deploy_args(tmp_path, terrain=terrain, cmd=(0.5, 0.0, 0.0), duration=0.5, **rise)
-        model, step_under = go2_deploy.build_scene(args, seed=1)
-        added = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0][1:]  # after the floor
-        if terrain == "clutter":  # the training task's obstacles: same kinds, sizes and density
-            assert [k[:4] for k in go2_deploy.CLUTTER] == [k[:4] for k in _genvs.GO2_CLUTTER]
-            assert 100 < len(added) < 160 and 2 * model.geom_rbound[added].min() >= 0.02
-            tops = model.geom_pos[added, 2] + model.geom_size[added, 0]
-            assert tops.max() <= 0.04 + 1e-9 and np.all(np.linalg.norm(model.geom_pos[added, :2], axis=1) > 0.5)
-            assert not np.allclose(go2_deploy.build_scene(args, seed=2)[0].geom_pos[added], model.geom_pos[added])
-        else:
-            assert len(added) == extra and np.isclose(model.geom_pos[added, 2] + model.geom_size[added, 2],
-                                                      0.12 * np.arange(1, 7)).all()
-            first = model.geom_pos[added[0], 0] - model.geom_size[added[0], 0]
-            assert (step_under(first - 0.01, 0), step_under(first + 0.01, 0), step_under(first + 5, 0)) == (0, 1, 6)
-        assert model.nq == flat.nq and model.nu == flat.nu
-        result = go2_deploy.run(args)
-        assert result["terrain"] == terrain and ("steps_climbed" in result) == (terrain == "stairs")
-        assert result["sim_s"] == pytest.approx(0.5)
-
-
-def test_deploy_stairs_fall_height_is_measured_from_the_lowest_tread_under_the_hips(tmp_path):
-    """The fall check's base height on stairs: above the lowest tread under the four hips, not the tread under
-    the base's centre, which with the centre just past a riser reads a walking robot as fallen."""
-    args = _deploy_args(tmp_path, terrain="stairs", rise=0.15, cmd=(0.5, 0.0, 0.0), duration=0.5)
-    model, step_under = go2_deploy.build_scene(args, seed=1)
-    robot, data = go2_deploy.Go2(model, [23.7, 23.7, 35.55] * 4), _dmj.MjData(model)
-    first = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0][1]  # the first step, after the floor
-    riser = model.geom_pos[first, 0] - model.geom_size[first, 0]
-    heights = []
-    for x, yaw in ((riser + 5 * go2_deploy.STAIRS_TREAD + 0.05, 0.0),  # centre over the platform, hind hips tread 5
-                   (riser + 5 * go2_deploy.STAIRS_TREAD + 0.05, np.pi),  # the same facing back: front hips behind
-                   (riser + 5 * go2_deploy.STAIRS_TREAD + 1.0, 0.3),  # all four over the platform
-                   (riser - 0.5, 0.0)):  # before the stairs
-        data.qpos[robot.base_qadr:robot.base_qadr + 7] = [x, 0.0, 1.0, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
-        _dmj.mj_forward(model, data)
-        heights.append((step_under(x, 0.0), go2_deploy.height_on_stairs(robot, data, step_under, 0.15)))
-    np.testing.assert_allclose(heights, [(6, 1.0 - 5 * 0.15), (6, 1.0 - 5 * 0.15), (6, 1.0 - 6 * 0.15), (0, 1.0)])
-
-
 def test_eval_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
     base = go2_deploy.build_scene(_deploy_args(tmp_path), 0)[0]
     robot = go2_deploy.Go2(base, [23.7, 23.7, 35.55] * 4)
-    assert len(robot.feet) == 4 and {base.geom(g).name for g in robot.feet} == {f"{l}_foot" for l in _GO2_LEGS}
+    assert len(robot.feet) == 4 and {base.geom(g).name for g in robot.feet} == {f"{l}_foot" for l in GO2_LEGS}
     men = go2_deploy.build_scene(_deploy_args(tmp_path), 0)[0]
     go2_eval.apply_variant(men, robot, go2_eval.VARIANTS["menagerie"])  # Menagerie go2.xml's values
-    assert (men.opt.cone, men.opt.impratio) == (_dmj.mjtCone.mjCONE_ELLIPTIC, 100)
+    assert (men.opt.cone, men.opt.impratio) == (mujoco.mjtCone.mjCONE_ELLIPTIC, 100)
     np.testing.assert_allclose(men.dof_damping[robot.dadr], 2.0)
     np.testing.assert_allclose(men.dof_frictionloss[robot.dadr], 0.2)
     assert np.all(men.geom_condim[robot.feet] == 6) and np.all(men.geom_priority[robot.feet] == 1)
     np.testing.assert_allclose(men.geom_friction[robot.feet], [[0.8, 0.02, 0.01]] * 4)
-    np.testing.assert_allclose(men.geom_solimp[robot.feet, :3], [_genvs.GO2_SOLIMP[1]] * 4)  # contact_softness 1
+    np.testing.assert_allclose(men.geom_solimp[robot.feet, :3], [envs.GO2_SOLIMP[1]] * 4)  # contact_softness 1
     # Every variant's parameters lie inside the training ranges, and every variant runs in the deploy loop.
-    ranges = _genvs.GO2_RANDOMIZATION
+    ranges = envs.GO2_RANDOMIZATION
     for name, v in go2_eval.VARIANTS.items():
         for key, table in (("damping", "joint_damping"), ("frictionloss", "joint_friction"), ("armature", "armature"),
                            ("friction", "friction"), ("added_mass", "added_mass"), ("kp", "kp_factor"),
@@ -2030,7 +1905,7 @@ def test_eval_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
     table = capsys.readouterr().out
     assert all(name in table for name in go2_eval.VARIANTS) and "falls" in table
     # A variant written as JSON edits runs exactly as the same named entry does.
-    as_json = go2_eval.run(_eval_args(tmp_path, variant=_gjson.dumps(go2_eval.VARIANTS["menagerie"]), duration=0.3))
+    as_json = go2_eval.run(_eval_args(tmp_path, variant=json.dumps(go2_eval.VARIANTS["menagerie"]), duration=0.3))
     named = go2_eval.run(_eval_args(tmp_path, variant="menagerie", duration=0.3))
     assert _strip_timing(as_json) == _strip_timing(named) and as_json["segments"]
 
@@ -2045,85 +1920,12 @@ def test_eval_counts_the_segments_tracked_within_the_bars():
     assert go2_eval.cells_within_bars([walked, fell_late, {"fell": True, "segments": script[:1]}]) == (2, 9)
 
 
-def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad_input():
-    script = _gos.path.join(_gos.path.dirname(_gos.path.abspath(__file__)), "results", "go2_tracking.py")
-    run = lambda *a: _python(script, *a)
-    ok = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--split", "contact_softness",
-             "--action-noise", "0.24")  # the exploration noise of its training
-    assert ok.returncode == 0, ok.stderr
-    out = _gjson.loads(ok.stdout.strip().splitlines()[-1])
-    assert out["cmd"] == [0.5, 0, 0] and out["envs"] == 4 and len(out["vel"]) == 3 and out["action_noise"] == 0.24
-    assert 0.2 < out["vel"][0] < 0.8  # the shipped policy walks forward when asked, in its own training env
-    assert 0.005 < out["swing_peak_m"] < 0.3 and out["touchdowns_per_s"] > 1  # it steps, lifting its feet
-    split = out["fell_low_contact_softness"] + out["fell_high_contact_softness"]
-    assert split == out["robots_fell"] <= min(out["falls"], 4)
-    stand = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--shown-cmd", "0", "0", "0",
-                "--env-kwargs", '{"randomize": false}')
-    assert stand.returncode == 0 and "Warning" not in stand.stderr, stand.stderr
-    stand = _gjson.loads(stand.stdout.strip().splitlines()[-1])
-    assert stand["shown_cmd"] == [0, 0, 0] and abs(stand["vel"][0]) < 0.1  # shown no command, it stands
-    assert stand["vy_low_joint_damping"] is None  # randomisation off: one model, nothing to split
-    # the reward scores the true command: standing earns less of the tracking term than walking
-    assert stand["reward_terms"]["tracking_lin_vel"] < 0.7 * out["reward_terms"]["tracking_lin_vel"]
-    # --objective: PPO's objective under training's commands; the policy beats itself with a large action noise
-    goal = [_gjson.loads(run("--objective", "--envs", "6", "--steps", "620", "--action-noise", noise,
-                             "--seed", "3").stdout.strip().splitlines()[-1]) for noise in ("0", "1.5")]
-    assert all(g["objective"] and g["envs"] == 6 and g["return_se"] >= 0 for g in goal)
-    assert goal[0]["return"] > 0.5 and goal[1]["return"] < 0.7 * goal[0]["return"], goal
-    assert goal[1]["falls_per_1000_steps"] > goal[0]["falls_per_1000_steps"]
-    # the mirror loss of the shipped one-sided policy (README, "Left-right symmetry": ~10), against its action size
-    assert 1.0 < goal[0]["mirror_loss"] < 100 * goal[0]["mean_abs_action"] ** 2, goal[0]
-    for bad in (["--split", "nope"], ["--steps", "50"], ["--policy", __file__], ["--action-noise", "-1"],
-                ["--env-kwargs", "[1]"], ["--env-kwargs", '{"nope": 1}'], ["--objective", "--cmd", "0", "0", "0"],
-                ["--objective", "--steps", "600"]):
-        proc = run(*bad)
-        assert proc.returncode != 0 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
-
-
-def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
-    _untrained_policy(tmp_path / "obs48.pt", net_obs_dim=48)  # metadata says 45, the network wants 48
-    _untrained_policy(tmp_path / "meta48.pt", net_obs_dim=48, meta_obs_dim=48)  # obs_dim != sum of obs_terms
-    (tmp_path / "garbage.pt").write_bytes(b"\x00not a policy" * 100)
-    torch.jit.save(torch.jit.script(torch.nn.Linear(45, 12)), str(tmp_path / "nometa.pt"))
-    ant_meta = {"format": "flowcritic-policy/1", "env": "Ant", "obs_dim": 105, "act_dim": 8}
-    _dfc.export_policy(str(tmp_path / "ant.pt"), _dfc.Actor(105, 8, (8,)), _dfc.Normalizer(105), ant_meta)
-    clock_terms = _go2_metadata()["obs_terms"] + [{"name": "gait_clock", "dim": 2, "scale": [1.0, 1.0]}]
-    _untrained_policy(tmp_path / "noclock.pt", 47, 47, obs_terms=clock_terms)  # a clock without its frequency
-    for name, msg in [("obs48.pt", "does not accept observations of size 45"), ("meta48.pt", "obs_dim 48 != 45"),
-                      ("noclock.pt", "gait_clock needs a gait_frequency > 0"),
-                      ("garbage.pt", "not a TorchScript file"), ("nometa.pt", "no readable metadata"),
-                      ("missing.pt", "not found"), ("ant.pt", "trained on 'Ant', not on a Go2 task")]:
-        with pytest.raises(go2_deploy.DeployError, match=msg):
-            go2_deploy.load_policy(str(tmp_path / name))
-    p = _python(_DEPLOY, "--policy", str(tmp_path / "obs48.pt"))
-    assert p.returncode != 0 and p.stdout == "", p.stdout
-    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
-    assert p.stderr.startswith("error: policy")
-
-
-def test_deploy_refuses_bad_mjcf(tmp_path):
-    policy = _untrained_policy(tmp_path / "policy.pt")
-    (tmp_path / "broken.xml").write_text("<mujoco><worldbody><geom")
-    (tmp_path / "nojoints.xml").write_text('<mujoco><worldbody><body><freejoint/><geom size="0.1"/></body>'
-                                           '</worldbody></mujoco>')
-    servo = (_DROOT / "assets/go2/go2.xml").read_text().replace("<motor name=", '<position kp="20" name=')
-    (tmp_path / "go2.xml").write_text(servo)
-    (tmp_path / "scene.xml").write_text((_DROOT / "assets/go2/scene.xml").read_text())
-    for xml, msg in [("broken.xml", "cannot load MJCF"), ("nojoints.xml", "no joint FL_hip_joint"),
-                     ("missing.xml", "cannot load MJCF"), ("scene.xml", "not a torque motor")]:
-        with pytest.raises(go2_deploy.DeployError, match=msg):
-            go2_deploy.run(go2_deploy.Args(policy=policy, xml=str(tmp_path / xml), duration=0.1))
-    p = _python(_DEPLOY, "--policy", policy, "--xml", str(tmp_path / "broken.xml"))
-    assert p.returncode != 0 and "Traceback" not in p.stderr
-    assert p.stderr.startswith("error: cannot load MJCF")
-
-
 def test_eval_record_touches_nothing_without_a_renderer(tmp_path, monkeypatch):
     def no_opengl(*args, **kwargs):
         raise RuntimeError("no OpenGL context")
 
     monkeypatch.setattr(go2_eval.mujoco, "Renderer", no_opengl)
-    model = _dmj.MjModel.from_xml_path(str(_DROOT / "assets/go2/scene.xml"))
+    model = mujoco.MjModel.from_xml_path(str(GO2_DIR / "scene.xml"))
     with pytest.raises(go2_deploy.DeployError, match="needs an OpenGL backend"):
         go2_eval.open_recorder(model, str(tmp_path / "run.mp4"), fps=25)
     assert list(tmp_path.iterdir()) == []
@@ -2133,15 +1935,9 @@ def test_eval_record_touches_nothing_without_a_renderer(tmp_path, monkeypatch):
 
 
 # ===================================================================== toy.py
+
 def test_toy_quick_run_reports_what_it_computes_and_shows_the_known_structure(tmp_path):
-    import json
-    import math
-    import os
-
-    import toy
-
-    root = os.path.dirname(os.path.abspath(__file__))
-    proc = _python(os.path.join(root, "toy.py"), "--quick", "--out", str(tmp_path), cwd=root)
+    proc = _python(str(ROOT / "toy.py"), "--quick", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (tmp_path / "toy.png").stat().st_size > 10_000
     result = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -2150,12 +1946,12 @@ def test_toy_quick_run_reports_what_it_computes_and_shows_the_known_structure(tm
     args = toy.parse_args(["--quick", "--out", str(tmp_path / "unused")])
     assert (args.seeds, args.grid) == (2, 21)
     assert toy.parse_args(["--quick", "--seeds", "3", "--out", str(tmp_path / "unused")]).seeds == 3  # given flags win
-    _, grid = toy.eval_grid(args.grid)
-    masks, truth = toy.regions(grid), toy.v_star(grid)
+    _, states = toy.eval_grid(args.grid)
+    masks, truth = toy.regions(states), toy.v_star(states)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        est = [toy.evaluate(args, *toy.train(args, seed), grid) for seed in (1, 2)]
+        est = [toy.evaluate(args, *toy.train(args, seed), states) for seed in (1, 2)]
     finally:
         torch.set_num_threads(threads)
 
@@ -2182,10 +1978,6 @@ def test_toy_quick_run_reports_what_it_computes_and_shows_the_known_structure(tm
 
 
 def test_toy_reward_distribution():
-    import math
-
-    import toy
-
     torch.manual_seed(0)
     s = torch.tensor([[0.3, -0.2], [1.5, 1.5], [2.5, -2.9]])
     r = toy.sample_reward(s, 200_000)
@@ -2200,8 +1992,241 @@ def test_toy_reward_distribution():
     assert m["ood"].tolist() == [False, False, True]
 
 
+# ===================================================================== results/grid.py
+
+_GRID_EXTRA = tiny_cli(env=None, total_timesteps=None, eval_every=128)  # grid.py gives the task and the steps
+
+
+def _grid(tmp_path, *extra):
+    return subprocess.run([sys.executable, str(ROOT / "results" / "grid.py"), "--out", str(tmp_path / "out"),
+                    "--runs-dir", str(tmp_path / "runs"), "--readme", "", "--only", "main", "--tasks", "Hopper",
+                    "--seeds", "1", "--steps", "256", "--jobs", "2", "--extra", " ".join(_GRID_EXTRA), *extra],
+                   capture_output=True, text=True, timeout=300, cwd=ROOT)
+
+
+def test_grid_driver_resumes_interrupted_runs_and_skips_finished_ones(tmp_path):
+    (tmp_path / "out").mkdir()
+    interrupted = tmp_path / "runs" / "cpu" / "Hopper_flow_s1"
+    assert _run(*tiny_cli(seed=1, total_timesteps=128, eval_every=128, checkpoint_every=10, exp_name="cpu",
+                          critic="flow", run_dir=interrupted)).returncode == 0
+    (interrupted / "summary.json").unlink()  # as a stop leaves it: a checkpoint, no summary
+    p = _grid(tmp_path)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "--resume" in (interrupted / "stdout.log").read_text()
+    rows = list(csv.DictReader(open(tmp_path / "out" / "runs.csv")))
+    assert sorted((r["critic"], r["steps"]) for r in rows) == [("flow", "256"), ("mse", "256")]
+    curves = list(csv.DictReader(open(tmp_path / "out" / "curves.csv")))
+    assert sorted({(r["critic"], r["step"]) for r in curves}) == [(c, s) for c in ("flow", "mse") for s in ("0", "128", "256")]
+    p = _grid(tmp_path)
+    assert "2 of 2 runs done" in p.stdout and len(list(csv.DictReader(open(tmp_path / "out" / "runs.csv")))) == 2
+    assert (tmp_path / "out" / "curves.png").exists()
+
+
+def test_grid_driver_stopped_by_a_signal_keeps_its_runs_and_starts_nothing(tmp_path):
+    cmd = [sys.executable, str(ROOT / "results" / "grid.py"), "--out", str(tmp_path / "out"), "--runs-dir",
+           str(tmp_path / "runs"), "--readme", "", "--only", "main", "--tasks", "Hopper", "--seeds", "2",
+           "--steps", "100000", "--jobs", "2", "--extra", " ".join(_GRID_EXTRA)]
+    (tmp_path / "out").mkdir()
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    logs = [tmp_path / "runs" / "cpu" / f"Hopper_{c}_s1" / "stdout.log" for c in ("flow", "mse")]
+    deadline = time.time() + 120
+    while not all(l.exists() and "iter " in l.read_text() for l in logs) and time.time() < deadline:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGTERM)
+    out = p.communicate(timeout=120)[0]
+    assert p.returncode == 128 + signal.SIGTERM, out
+    assert out.count("start ") == 2 and out.count("stopped ") == 2 and "FAILED" not in out, out
+    assert all((l.parent / "checkpoint.pt").exists() for l in logs)  # each run resumes where it stopped
+    assert not (tmp_path / "out" / "runs.csv").exists()
+
+
+def test_grid_output_into_a_closed_pipe_leaves_the_driver_supervising(monkeypatch):
+    # `grid.py | head -1`: the driver must outlive its reader, or its runs would go on unsupervised
+    read, write = os.pipe()
+    os.close(read)
+    out = os.fdopen(write, "w")
+    monkeypatch.setattr(sys, "stdout", out)
+    grid.say("start ...")
+    grid.say("done ...")  # and after it, quietly
+    out.close()  # what was left in the buffer goes nowhere, without an error
+
+
+def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_and_the_fifth_last():
+    jobs = grid.grid(grid.TASKS, range(1, 6), range(1, 4))
+    assert len(jobs) == len(set(jobs))
+    kinds = [("main" if c in ("flow", "mse") and v == "cpu" else "base" if c in ("avc", "cve", "qd") else "other")
+             for _, c, v, _ in jobs]
+    assert [k for k in kinds if k != "other"] == ["main"] * 50 + ["base"] * 45
+    base = [t for (t, c, _, _), k in zip(jobs, kinds) if k == "base"]
+    assert set(base[:36]) == set(grid.TASKS[:4]) and set(base[36:]) == {grid.TASKS[4]}
+    after_main = max(i for i, k in enumerate(kinds) if k == "main") + 1
+    assert kinds[after_main + 36:] == ["other"] * (len(jobs) - after_main - 45) + ["base"] * 9  # ablations, Table I
+    assert grid.grid(grid.TASKS, range(1, 6), range(1, 4), ("baselines",)) == [j for j, k in zip(jobs, kinds)
+                                                                               if k == "base"]
+
+
+def test_results_table_from_a_synthetic_csv():
+    rows = [dict(env="Hopper", critic=c, variant="cpu", seed=s, eval_return=v)
+            for c, vals in (("flow", [10, 11, 12]), ("mse", [1, 2, 3]), ("qd", [5, 5, 6])) for s, v in enumerate(vals)]
+    rows += [dict(env="Ant", critic=c, variant="cpu", seed=s, eval_return=v)
+             for c, vals in (("flow", [1, 5, 9]), ("mse", [2, 6, 8])) for s, v in enumerate(vals)]
+    rows += [dict(env="Ant", critic="mse", variant="no_vclip", seed=9, eval_return=1e6)]  # not the cpu variant
+    rows += [dict(env="Ant", critic="avc", variant="cpu", seed=1, eval_return=3.4)]  # one seed: no std
+    md = grid.table(rows).splitlines()
+    hopper, ant = next(l for l in md if l.startswith("| Hopper")), next(l for l in md if l.startswith("| Ant"))
+    assert "**11 ± 1 (3)**" in hopper and "| 2 ± 1 (3) |" in hopper and "wins" in hopper
+    assert "**5 ± 2 (3)**" in ant.split("|")[3] and "tie" in ant  # mse best on Ant, CI over 0
+    assert ant.split("|")[4].strip() == "3 (1)"
+    d, lo, hi = grid.bootstrap_diff([10, 11, 12], [1, 2, 3])
+    assert d == 9 and 7 <= lo <= 9 <= hi <= 11
+    vs = grid.versus(rows).splitlines()  # FlowCritic - PPO, PPO_AVC, PPO_CVE, PPO_QD
+    hopper, ant = next(l for l in vs if l.startswith("| Hopper")), next(l for l in vs if l.startswith("| Ant"))
+    cells = [c.strip() for c in hopper.split("|")[2:6]]
+    assert cells[0].startswith("+9 [") and cells[0].endswith("wins") and cells[1:3] == ["–", "–"]
+    assert cells[3].startswith("+6 [") and cells[3].endswith("wins")  # flow 10-12 vs qd 5-6
+    assert "tie" in ant.split("|")[2] and ant.split("|")[3].strip() == "–"  # one avc seed: no interval
+    assert not any(l.startswith("| Humanoid") for l in vs)
+
+
+def test_grid_report_into_another_folder_leaves_the_readme_alone(tmp_path):
+    readme = (ROOT / "README.md").read_bytes()
+    p = subprocess.run([sys.executable, str(ROOT / "results" / "grid.py"), "--report", "--out", str(tmp_path)],
+                capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert (ROOT / "README.md").read_bytes() == readme
+
+
+# ===================================================================== results/bench.py
+
+def test_bench_runs_on_a_task_whose_critic_sees_more_than_the_actor():
+    # Go2's critic observation (privileged terms) is longer than the policy's: the sampled states
+    # must all be critic observations (the first batch was once the policy's, a size mismatch).
+    p = _python("results/bench.py", "--env", "Go2", "--num-envs", "4", "--num-steps", "4", "--num-minibatches", "1",
+                "--update-epochs", "1", "--actor-hidden", "16", "--critic-hidden", "16", "16", "--threads", "1")
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+    assert "return sampling fp32: 20 states" in p.stdout and "flow / mse iteration time" in p.stdout, p.stdout
+    per_iter = [float(l.split()[1]) for l in p.stdout.splitlines() if l.startswith(("mse:", "flow:"))]
+    assert len(per_iter) == 2 and all(t > 0 for t in per_iter), p.stdout  # read back from the runs' own logs
+
+
+def test_bench_resume_refuses_a_checkpoint_without_a_flow_field(tmp_path):
+    assert _run(*tiny_cli(critic="mse", total_timesteps=128, run_dir=tmp_path)).returncode == 0
+    p = _python("results/bench.py", "--resume", str(tmp_path / "checkpoint.pt"))
+    assert p.returncode != 0 and p.stderr.startswith("error: --resume compares a trained flow field") and p.stdout == "", p.stderr
+    assert len(p.stderr.splitlines()) == 1
+
+
+# ===================================================================== results/env_bench.py
+
+def test_envs_bench_counts_its_steps_and_its_limit_runs_the_same_physics():
+    rows = env_bench.bench("Hopper", 8, steps=4, gym_envs=2, threads=2, rounds=2)
+    assert [(r["envs"], r["env_steps"]) for r in rows] == [(8, 32), (8, 32), (2, 8)]  # 4 batched steps of 8 envs
+    # The rollout "limit" is only a limit if it runs the same physics: same states, step by step.
+    env = envs.make("Ant", 4, seed=0, num_threads=1)
+    env.reset()
+    step, pool = env_bench.rollout_limit(env, threads=2)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        ctrl = rng.uniform(*env.model.actuator_ctrlrange.T, (4, env.model.nu))
+        limit = step(ctrl).copy()
+        env.physics_step(ctrl)
+        np.testing.assert_allclose(env_bench.rollout_state(env), limit, rtol=0, atol=1e-12)
+    pool.close()
+
+
+# ===================================================================== results/tb_curves.py
+
+def test_tb_curves_plots_a_runs_log_and_keeps_an_existing_figure(tmp_path):
+    run = tmp_path / "run"
+    assert _run(*tiny_cli(total_timesteps=384, eval_every=128, run_dir=run)).returncode == 0
+    out, script = tmp_path / "curves.png", str(ROOT / "results" / "tb_curves.py")
+    argv = [sys.executable, script, str(run), "--labels", "tiny", "--out", str(out)]
+    first = subprocess.run(argv, capture_output=True, text=True)
+    assert first.returncode == 0 and out.read_bytes()[:4] == b"\x89PNG", first.stderr
+    before = out.read_bytes()
+    second = subprocess.run(argv, capture_output=True, text=True)
+    assert second.returncode == 1 and second.stderr.startswith("error: ") and out.read_bytes() == before
+    typo = subprocess.run([*argv[:-1], str(tmp_path / "other.png"), "--tags", "charts/SPSS"], capture_output=True,
+                          text=True)
+    assert typo.returncode == 1 and typo.stderr.startswith("error: ") and not (tmp_path / "other.png").exists()
+
+
+# ===================================================================== results/distribution.py
+
+def test_distribution_script_builds_the_task_with_the_runs_env_kwargs(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    assert _run(*tiny_cli(env_kwargs='{"frame_skip": 2, "healthy_reward": 0.5}', total_timesteps=128,
+                          run_dir=run)).returncode == 0
+    made, make = [], distribution.envs.make
+    monkeypatch.setattr(distribution.envs, "make", lambda *a, **kw: made.append(kw) or make(*a, **kw))
+    monkeypatch.setattr(sys, "argv", ["distribution.py", "--ckpt", str(run / "checkpoint.pt"), "--states", "2",
+                                       "--rollouts", "2", "--horizon", "4", "--samples", "8", "--out", str(tmp_path)])
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    distribution.main()
+    assert made and all((kw["frame_skip"], kw["healthy_reward"]) == (2, 0.5) for kw in made), made
+
+
+def test_distribution_script_runs_and_keeps_its_outputs(tmp_path):
+    """results/distribution.py end to end on a tiny flow run: one JSON line with the comparison, the figure
+    and JSON written; a second run into the same folder is refused (one line) and leaves both untouched."""
+    run = tmp_path / "run"
+    assert _run(*tiny_cli(total_timesteps=256, run_dir=run)).returncode == 0
+    cmd = [str(ROOT / "results" / "distribution.py"), "--ckpt", str(run / "checkpoint.pt"),
+           "--states", "4", "--rollouts", "2", "--horizon", "8", "--samples", "16", "--out", str(tmp_path)]
+    p = _python(*cmd, env={**os.environ, "MPLBACKEND": "Agg"})
+    assert p.returncode == 0, p.stderr[-2000:]
+    outputs = [tmp_path / f"distribution_Hopper.{ext}" for ext in ("png", "json")]
+    printed, saved = json.loads(p.stdout.strip().splitlines()[-1]), json.loads(outputs[1].read_text())
+    assert printed.keys() == saved.keys() and (saved["env"], saved["states"], saved["samples"]) == ("Hopper", 4, 16)
+    assert outputs[0].stat().st_size > 10_000
+    before = [f.read_bytes() for f in outputs]
+    again = _python(*cmd)
+    assert again.returncode == 1 and again.stderr.startswith("error: ") and len(again.stderr.splitlines()) == 1
+    assert "--overwrite" in again.stderr and [f.read_bytes() for f in outputs] == before
+
+
+# ===================================================================== results/go2_tracking.py
+
+def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad_input():
+    script = str(ROOT / "results" / "go2_tracking.py")
+    run = lambda *a: _python(script, *a)
+    ok = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--split", "contact_softness",
+             "--action-noise", "0.24")  # the exploration noise of its training
+    assert ok.returncode == 0, ok.stderr
+    out = json.loads(ok.stdout.strip().splitlines()[-1])
+    assert out["cmd"] == [0.5, 0, 0] and out["envs"] == 4 and len(out["vel"]) == 3 and out["action_noise"] == 0.24
+    assert 0.2 < out["vel"][0] < 0.8  # the shipped policy walks forward when asked, in its own training env
+    assert 0.005 < out["swing_peak_m"] < 0.3 and out["touchdowns_per_s"] > 1  # it steps, lifting its feet
+    split = out["fell_low_contact_softness"] + out["fell_high_contact_softness"]
+    assert split == out["robots_fell"] <= min(out["falls"], 4)
+    stand = run("--envs", "4", "--steps", "150", "--cmd", "0.5", "0", "0", "--shown-cmd", "0", "0", "0",
+                "--env-kwargs", '{"randomize": false}')
+    assert stand.returncode == 0 and "Warning" not in stand.stderr, stand.stderr
+    stand = json.loads(stand.stdout.strip().splitlines()[-1])
+    assert stand["shown_cmd"] == [0, 0, 0] and abs(stand["vel"][0]) < 0.1  # shown no command, it stands
+    assert stand["vy_low_joint_damping"] is None  # randomisation off: one model, nothing to split
+    # the reward scores the true command: standing earns less of the tracking term than walking
+    assert stand["reward_terms"]["tracking_lin_vel"] < 0.7 * out["reward_terms"]["tracking_lin_vel"]
+    # --objective: PPO's objective under training's commands; the policy beats itself with a large action noise
+    goal = [json.loads(run("--objective", "--envs", "6", "--steps", "620", "--action-noise", noise,
+                             "--seed", "3").stdout.strip().splitlines()[-1]) for noise in ("0", "1.5")]
+    assert all(g["objective"] and g["envs"] == 6 and g["return_se"] >= 0 for g in goal)
+    assert goal[0]["return"] > 0.5 and goal[1]["return"] < 0.7 * goal[0]["return"], goal
+    assert goal[1]["falls_per_1000_steps"] > goal[0]["falls_per_1000_steps"]
+    # the mirror loss of the shipped one-sided policy (README, "Left-right symmetry": ~10), against its action size
+    assert 1.0 < goal[0]["mirror_loss"] < 100 * goal[0]["mean_abs_action"] ** 2, goal[0]
+    for bad in (["--split", "nope"], ["--steps", "50"], ["--policy", __file__], ["--action-noise", "-1"],
+                ["--env-kwargs", "[1]"], ["--env-kwargs", '{"nope": 1}'], ["--objective", "--cmd", "0", "0", "0"],
+                ["--objective", "--steps", "600"]):
+        proc = run(*bad)
+        assert proc.returncode != 0 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
 # ===================================================================== bad input, every program
-_GYM_ANT_XML = _gos.path.join(_envs.GYM_ASSETS, "ant.xml")
+
+_GYM_ANT_XML = os.path.join(envs.GYM_ASSETS, "ant.xml")
+
+
 # (program, argv): each must fail before any work. {tmp} is the run's own folder (its cwd, holding
 # existing.mp4 and toy.png from an "earlier run"), {inputs} a shared folder of bad input files.
 BAD_CLI = [
@@ -2319,10 +2344,10 @@ def _bad_inputs(tmp_path_factory):
     folder = tmp_path_factory.mktemp("bad_inputs")
     (folder / "garbage.pt").write_bytes(b"\x00not a policy" * 100)
     (folder / "notes.txt").write_text("a file, not a folder\n")
-    torch.save({"format": _dfc.CHECKPOINT_FORMAT}, folder / "partial.pt")
+    torch.save({"format": fc.CHECKPOINT_FORMAT}, folder / "partial.pt")
     (folder / "toy.png").mkdir()
     ant_meta = {"format": "flowcritic-policy/1", "env": "Ant", "obs_dim": 105, "act_dim": 8}
-    _dfc.export_policy(str(folder / "ant.pt"), _dfc.Actor(105, 8, (8,)), _dfc.Normalizer(105), ant_meta)
+    fc.export_policy(str(folder / "ant.pt"), fc.Actor(105, 8, (8,)), fc.Normalizer(105), ant_meta)
     return folder
 
 
@@ -2335,9 +2360,9 @@ def _bad_cli_runs(tmp_path_factory, _bad_inputs):
     """Every BAD_CLI case, each in its own folder, all at once (_run_forked). -> for each case (its folder, the
     folder's files before, the finished process), and whether the shared inputs and assets/ were left untouched
     by all of them."""
-    assets = _DROOT / "assets"
+    assets = ROOT / "assets"
     shared = lambda: (_snapshot(_bad_inputs), {p: p.stat().st_mtime_ns for p in assets.rglob("*")})
-    env = {k: v for k, v in _gos.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     folders, cases = [], []
     for program, argv in BAD_CLI:
         tmp = tmp_path_factory.mktemp("bad_cli")
@@ -2345,7 +2370,7 @@ def _bad_cli_runs(tmp_path_factory, _bad_inputs):
         (tmp / "toy.png").write_bytes(b"an earlier figure")
         argv = [a.replace("{tmp}", str(tmp)).replace("{inputs}", str(_bad_inputs)) for a in argv]
         folders.append((tmp, _snapshot(tmp)))
-        cases.append((_DROOT / program, argv, tmp, env))
+        cases.append((ROOT / program, argv, tmp, env))
     shared_before = shared()
     runs = [(tmp, before, p) for (tmp, before), p in zip(folders, _run_forked(cases))]
     return runs, shared() == shared_before
@@ -2369,61 +2394,82 @@ def test_bad_cli_input_is_refused(case, _bad_cli_runs):
 def test_output_into_a_closed_pipe_ends_without_a_traceback(program, argv):
     """`python X --help | head -1`: the reader gone before the output is written ends the program quietly
     (SIGPIPE, as Unix tools), not with a BrokenPipeError traceback."""
-    read, write = _os.pipe()
-    _os.close(read)  # the reader is gone before the program writes: every write fails
+    read, write = os.pipe()
+    os.close(read)  # the reader is gone before the program writes: every write fails
     try:
-        p = _sp.run([_sys.executable, str(_DROOT / program), *argv], stdout=write, stderr=_sp.PIPE, text=True,
-                    timeout=120)
+        p = subprocess.run([sys.executable, str(ROOT / program), *argv], stdout=write, stderr=subprocess.PIPE,
+                           text=True, timeout=120)
     finally:
-        _os.close(write)
+        os.close(write)
     assert "Traceback" not in p.stderr and "BrokenPipeError" not in p.stderr, p.stderr[-2000:]
 
 
-def test_tb_curves_plots_a_runs_log_and_keeps_an_existing_figure(tmp_path):
-    run = tmp_path / "run"
-    assert _run(*TINY, "--total-timesteps", "384", "--run-dir", str(run)).returncode == 0
-    out, script = tmp_path / "curves.png", str(_DROOT / "results" / "tb_curves.py")
-    argv = [_sys.executable, script, str(run), "--labels", "tiny", "--out", str(out)]
-    first = _sp.run(argv, capture_output=True, text=True)
-    assert first.returncode == 0 and out.read_bytes()[:4] == b"\x89PNG", first.stderr
-    before = out.read_bytes()
-    second = _sp.run(argv, capture_output=True, text=True)
-    assert second.returncode == 1 and second.stderr.startswith("error: ") and out.read_bytes() == before
-    typo = _sp.run([*argv[:-1], str(tmp_path / "other.png"), "--tags", "charts/SPSS"], capture_output=True, text=True)
-    assert typo.returncode == 1 and typo.stderr.startswith("error: ") and not (tmp_path / "other.png").exists()
+def test_envs_bad_input():
+    with pytest.raises(ValueError, match="Ant"):
+        envs.make("NoSuchEnv-v0", 2)
+    env = envs.make("HalfCheetah", 2)
+    env.reset()
+    with pytest.raises(ValueError, match="shape"):
+        env.step(torch.zeros(3, env.act_dim))
+    with pytest.raises(ValueError, match="non-finite"):
+        env.step(torch.tensor([[0.0] * 5 + [float("nan")], [0.0] * 6]))
+    qpos, qvel = env.qpos.copy(), env.qvel.copy()
+    for bad in (qpos.ravel(), qpos.T, qpos[:1]):  # same number of values, or too few: never reshaped
+        with pytest.raises(ValueError, match=r"qpos must have shape \(2, 9\)"):
+            env.set_state(bad, qvel)
+    pendulum = envs.make("InvertedPendulum-v5", 2)
+    with pytest.raises(ValueError, match=r"qvel must have shape \(2, 2\)"):
+        pendulum.set_state(np.zeros((2, 2)), np.zeros(4))
 
 
-def test_distribution_script_builds_the_task_with_the_runs_env_kwargs(tmp_path, monkeypatch):
-    run = tmp_path / "run"
-    assert _run(*TINY, "--env-kwargs", '{"frame_skip": 2, "healthy_reward": 0.5}', "--total-timesteps", "128",
-                "--run-dir", str(run)).returncode == 0
-    _sys.path.insert(0, _os.path.join(ROOT, "results"))
-    import distribution
-    made, make = [], distribution.envs.make
-    monkeypatch.setattr(distribution.envs, "make", lambda *a, **kw: made.append(kw) or make(*a, **kw))
-    monkeypatch.setattr(_sys, "argv", ["distribution.py", "--ckpt", str(run / "checkpoint.pt"), "--states", "2",
-                                       "--rollouts", "2", "--horizon", "4", "--samples", "8", "--out", str(tmp_path)])
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    distribution.main()
-    assert made and all((kw["frame_skip"], kw["healthy_reward"]) == (2, 0.5) for kw in made), made
+BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
+    ("Go2", 2, {"noise": "false"}, "noise must be true or false, got 'false'"),
+    ("Go2", 2, {"randomize": 1}, "randomize must be true or false"),
+    ("Go2", 2, {"nosie": False}, "unknown option nosie; valid: .*noise"),
+    ("Go2", 2, {"kp": "20"}, "kp must be a number"),
+    ("Go2", 2, {"kd": float("nan")}, "kd must be a number"),
+    ("Go2", 2, {"frame_skip": 0}, "frame_skip must be >= 1"),
+    ("Go2", 2, {"push_interval_steps": 2.5}, "push_interval_steps must be an integer"),
+    ("Go2", 2, {"command_range": [1.0, 0.5]}, "command_range must be 3 numbers"),
+    ("Go2", 2, {"reward_scales": {"speed": 1.0}}, "reward_scales must be a dict of numbers with keys from"),
+    ("Go2", 2, {"tracking_sigma": 0}, "tracking_sigma must be a finite number > 0, got 0.0"),
+    ("Go2", 2, {"tracking_sigma": float("inf")}, "tracking_sigma must be a finite number > 0, got inf"),
+    ("Go2", 2, {"foot_height_target": -0.1}, "foot_height_target must be a finite number > 0, got -0.1"),
+    ("Go2", 2, {"gait_swing_hold": 1.0}, r"gait_swing_hold must be in \[0, 1\), got 1.0"),
+    ("Go2", 2, {"randomize_corner_prob": 1.5}, r"randomize_corner_prob must be in \[0, 1\], got 1.5"),
+    ("Go2", 2, {"history": 0}, "history must be >= 1, got 0"),
+    ("Go2", 2, {"command_nonzero_prob": [1.0, 1.0, 1.0]}, "unknown option command_nonzero_prob"),  # removed knobs
+    ("Go2", 2, {"randomize_ramp": 1000}, "unknown option randomize_ramp"),
+    ("Go2", 2, {"reward_scales": {"feet_height": -1.0}}, "reward_scales must be a dict of numbers with keys from"),
+    ("Go2", 2, {"reward_scales": {"feet_clearance": -1.0}}, "reward_scales must be a dict of numbers with keys from"),
+    ("Go2Clutter", 2, {"init_max_level": -1}, "init_max_level must be >= 0, got -1"),
+    ("Go2Clutter", 2, {"clutter_levels": 0}, "clutter_levels must be >= 1, got 0"),
+    ("Go2Stairs", 2, {"init_max_level": 10}, r"init_max_level must be in \[0, 9\]"),
+    ("Go2Stairs", 2, {"init_min_level": 4}, r"init_min_level must be in \[0, init_max_level\]"),
+    ("Hopper", 2, {"healthy_z_range": [0.7]}, "healthy_z_range must be 2 numbers"),
+    ("Hopper", 2, {"step": 1}, "unknown option step"),  # a method is not an option
+    ("Hopper", 2, {"xml": "/nonexistent.xml"}, "is not a file"),
+    ("Hopper", 2, {"xml": str(ROOT / "README.md")}, "xml .* does not load: XML parse error"),
+    ("Go2", 2, {"xml": os.path.join(envs.GYM_ASSETS, "ant.xml")}, "another robot: 8 joints and 8 actuators, the task's 12 and 12"),
+    ("Hopper", 2, {"xml": os.path.join(envs.GYM_ASSETS, "walker2d_v5.xml")}, "another robot: 9 joints"),
+    ("Pusher-v5", 2, {"frame_skip": 0}, "Gymnasium refuses .*ZeroDivisionError"),
+    ("Pusher-v5", 2, {"reward_dist_weight": "abc"}, "Gymnasium refuses .*TypeError"),  # fails at the first step
+    ("Pusher-v5", 2, {"render_mode": "human"}, "render_mode is not for training"),
+    ("Hopper", 0, {}, "num_envs must be an integer >= 1, got 0"),
+    ("Hopper", 2.0, {}, "num_envs must be an integer"),
+    ("Hopper", True, {}, "num_envs must be an integer"),
+    ("Hopper", 2, {"seed": -1}, "seed must be an integer >= 0"),
+    ("Hopper", 2, {"device": "gpu0"}, "'gpu0' is not a torch device"),
+    ("InvertedPendulum-v5", 2, {"reset_noise": 0.1}, "unknown keyword reset_noise; valid: .*reset_noise_scale"),
+    ("Ant-v5", 2, {"terminate_when_unhealthy": "false"}, "terminate_when_unhealthy must be true or false"),
+    ("NoSuchEnv-v0", 2, {}, "unknown env 'NoSuchEnv-v0'"),
+]
 
 
-def test_distribution_script_runs_and_keeps_its_outputs(tmp_path):
-    """results/distribution.py end to end on a tiny flow run: one JSON line with the comparison, the figure
-    and JSON written; a second run into the same folder is refused (one line) and leaves both untouched."""
-    import json
-
-    run = tmp_path / "run"
-    assert _run(*TINY, "--total-timesteps", "256", "--run-dir", str(run)).returncode == 0
-    cmd = [_os.path.join(ROOT, "results", "distribution.py"), "--ckpt", str(run / "checkpoint.pt"),
-           "--states", "4", "--rollouts", "2", "--horizon", "8", "--samples", "16", "--out", str(tmp_path)]
-    p = _python(*cmd, env={**_os.environ, "MPLBACKEND": "Agg"})
-    assert p.returncode == 0, p.stderr[-2000:]
-    outputs = [tmp_path / f"distribution_Hopper.{ext}" for ext in ("png", "json")]
-    printed, saved = json.loads(p.stdout.strip().splitlines()[-1]), json.loads(outputs[1].read_text())
-    assert printed.keys() == saved.keys() and (saved["env"], saved["states"], saved["samples"]) == ("Hopper", 4, 16)
-    assert outputs[0].stat().st_size > 10_000
-    before = [f.read_bytes() for f in outputs]
-    again = _python(*cmd)
-    assert again.returncode == 1 and again.stderr.startswith("error: ") and len(again.stderr.splitlines()) == 1
-    assert "--overwrite" in again.stderr and [f.read_bytes() for f in outputs] == before
+@pytest.mark.parametrize("name, num_envs, kwargs, match", BAD_MAKE)
+def test_envs_make_refuses_bad_arguments(name, num_envs, kwargs, match):
+    with pytest.raises(ValueError, match=match) as e:
+        envs.check_make(name, num_envs, **kwargs)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match=match):
+        envs.make(name, num_envs, **kwargs)
