@@ -16,6 +16,7 @@ Not included: the paper's Isaac Gym tasks (the MuJoCo tasks live in envs.py) and
 benchmark is results/bench.py.
 """
 import copy
+import difflib
 import fcntl
 import io
 import json
@@ -23,6 +24,7 @@ import math
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 import warnings
@@ -163,6 +165,8 @@ PRESETS = {
                 learning_rate=3e-4, anneal_lr=True, max_grad_norm=0.5, actor_hidden=(64, 64),
                 critic_hidden=(256, 256), eval_every=50_000, threads=1),
 }
+# Settings of older checkpoints that no longer exist and changed nothing a resume computes: dropped on resume.
+RETIRED_FIELDS = {"bench"}
 # What a resumed run may change: where and how it runs, not what it computes.
 RUNTIME_FIELDS = {"total_timesteps", "threads", "cuda", "checkpoint_every", "keep_every", "eval_every", "eval_episodes",
                   "resume", "run_dir", "track", "wandb_project", "exp_name"}
@@ -789,7 +793,7 @@ def load_init(path):
             raise ValueError(f"--init-from: {path} is neither a checkpoint nor a policy written by flowcritic.py")
         part = lambda prefix: {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
         src = {"actor_mean": part("actor_mean."), "obs_norm": part("obs_norm."), "critic": None,
-               "cobs_norm": None, "critic_kind": None, "reward_stats": None}
+               "cobs_norm": None, "critic_kind": None, "reward_stats": None, "env": load_policy(path)[1].get("env")}
     else:
         if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"--init-from: {path} is not a {CHECKPOINT_FORMAT} checkpoint written by flowcritic.py")
@@ -798,7 +802,7 @@ def load_init(path):
             raise ValueError(f"--init-from: {path} lacks {', '.join(missing)}: not a whole checkpoint")
         src = {"actor_mean": {k[5:]: v for k, v in ckpt["actor"].items() if k.startswith("mean.")},
                "obs_norm": ckpt["obs_norm"], "critic": ckpt["critic"], "cobs_norm": ckpt["cobs_norm"],
-               "critic_kind": ckpt["args"]["critic"],
+               "critic_kind": ckpt["args"]["critic"], "env": ckpt["args"].get("env"),
                "reward_stats": {k: v for k, v in ckpt["reward_scaler"].items() if k != "ret"}}
     if "0.weight" not in src["actor_mean"] or "mean" not in src["obs_norm"]:
         raise ValueError(f"--init-from: {path} holds no actor")
@@ -826,12 +830,15 @@ def holds_run(folder):
 
 
 def check_writable(folder, flag):
-    """The folder, or the nearest existing folder above it, must be writable; nothing is created here."""
+    """The folder, or the nearest existing folder above it, must be writable (a probe file is made and removed)."""
     probe = os.path.abspath(folder)
     while not os.path.exists(probe):
         probe = os.path.dirname(probe)
-    if not os.path.isdir(probe) or not os.access(probe, os.W_OK):
-        raise ValueError(f"{flag}: cannot write to {folder} ({probe} is not a writable folder)")
+    try:  # a file made and removed: os.access says yes to root even where nothing can be written (/proc)
+        assert os.path.isdir(probe)
+        tempfile.TemporaryFile(dir=probe).close()
+    except (AssertionError, OSError):
+        raise ValueError(f"{flag}: cannot write to {folder} ({probe} is not a writable folder)") from None
 
 
 class Diverged(RuntimeError):
@@ -921,6 +928,9 @@ class Runner:
         if a.init_from is not None and ckpt is None:
             src = load_init(a.init_from)
             init_actor(src, actor, obs_norm)
+            if src["env"] not in (None, a.env):  # the widths fit, the task is another (e.g. HalfCheetah -> Walker2d)
+                print(f"warning: --init-from {a.init_from} was trained on {src['env']}, this run is {a.env}",
+                      file=sys.stderr, flush=True)
             shapes = lambda sd: {k: v.shape for k, v in sd.items()}
             same = src["critic"] is not None and src["critic_kind"] == a.critic and \
                 shapes(src["critic"]) == shapes(critic.state_dict())
@@ -933,8 +943,12 @@ class Runner:
         if a.critic_warmup:
             note += f"\ncritic warm-up: the actor stays fixed for the first {a.critic_warmup} iterations"
         if ckpt is not None:
-            for name in ("actor", "critic", "obs_norm", "cobs_norm", "actor_opt", "critic_opt"):
-                state[name].load_state_dict(ckpt[name])
+            try:
+                for name in ("actor", "critic", "obs_norm", "cobs_norm", "actor_opt", "critic_opt"):
+                    state[name].load_state_dict(ckpt[name])
+            except (RuntimeError, ValueError, KeyError) as e:
+                raise ValueError(f"--resume: {a.resume}'s {name} does not fit the network its saved settings build "
+                                 f"({str(e).splitlines()[0][:200]})") from None
             state["scaler"].load_state_dict(ckpt["reward_scaler"])
             torch.set_rng_state(ckpt["torch_rng"])
             self.global_step, self.iteration, self.wall_before = ckpt["global_step"], ckpt["iteration"], ckpt["wall_s"]
@@ -973,13 +987,13 @@ class Runner:
         if threading.current_thread() is threading.main_thread():
             self.handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         self.start_time, self.start_step = time.time(), self.global_step
-        if self.eval_env is not None and self.global_step == 0:
+        if self.eval_env is not None and self.global_step == 0 and not self.eval_history:
             self.evaluate()
         return self
 
     def __exit__(self, kind, error, tb):
-        if kind is None and not self.stop and not os.path.isfile(os.path.join(self.run_dir, "policy.pt")):
-            self.save()  # a resumed run whose last export did not land
+        if kind is None and not all(os.path.isfile(os.path.join(self.run_dir, f)) for f in RUN_FILES[:2]):
+            self.save()  # stopped before the first checkpoint, or a resumed run whose last export did not land
         for s, h in self.handlers.items():
             signal.signal(s, h)
         kept = f"the last good checkpoint is kept: {self.ckpt_path}" if os.path.isfile(self.ckpt_path) \
@@ -1075,7 +1089,7 @@ class Runner:
                 "act_dim": env.act_dim, "action_low": self.act_low.tolist(), "action_high": self.act_high.tolist(),
                 "global_step": self.global_step, **env.export_metadata()}
         export_policy(os.path.join(self.run_dir, "policy.pt"), s["actor"], s["obs_norm"], meta)
-        if a.keep_every and self.iteration % a.keep_every == 0:
+        if a.keep_every and self.iteration and self.iteration % a.keep_every == 0:
             for name in ("checkpoint", "policy"):
                 kept = os.path.join(self.run_dir, f"{name}_{self.iteration}.pt")
                 if not os.path.exists(kept):  # never overwritten
@@ -1119,7 +1133,9 @@ def check_args(args):
     if args.critic not in CRITICS:
         raise ValueError(f"unknown critic {args.critic!r}; valid: {', '.join(CRITICS)}")
     if args.env not in envs.TASKS and args.env not in gym.registry:
-        raise ValueError(f"unknown env {args.env!r}; valid: {', '.join(envs.TASKS)} or a Gymnasium id such as Pusher-v5")
+        near = difflib.get_close_matches(args.env, list(envs.TASKS) + list(gym.registry), n=1)
+        raise ValueError(f"unknown env {args.env!r}" + (f" (did you mean {near[0]}?)" if near else "") +
+                         f"; valid: {', '.join(envs.TASKS)} or a Gymnasium id such as Pusher-v5")
     for name in ("num_envs", "num_steps", "update_epochs", "num_minibatches", "ode_steps", "n_critics",
                  "n_quantiles", "checkpoint_every", "eval_episodes", "total_timesteps"):
         need(getattr(args, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -1140,6 +1156,12 @@ def check_args(args):
          f"batch {args.num_envs}x{args.num_steps} is not divisible by {args.num_minibatches} minibatches")
     need(args.total_timesteps >= args.num_envs * args.num_steps,
          f"--total-timesteps {args.total_timesteps} is less than one batch of {args.num_envs}x{args.num_steps}")
+    need(args.num_envs * args.num_steps // args.num_minibatches >= 2,
+         f"a minibatch of {args.num_envs}x{args.num_steps} / {args.num_minibatches} holds fewer than 2 samples "
+         f"(advantage normalisation needs 2): fewer --num-minibatches or a larger batch")
+    need(0 <= args.seed < 2**32, f"--seed must be in [0, 2^32) (numpy's seed range), got {args.seed}")
+    need(args.exp_name != "" and "/" not in args.exp_name and args.exp_name not in (".", ".."),
+         f"--exp-name is a name, not a path: got {args.exp_name!r}")
     need(args.n_samples >= 2, f"--n-samples must be >= 2 (CoV needs a spread), got {args.n_samples}")
     need(0 <= args.trunc_m < args.n_samples,
          f"--trunc-m must be in [0, n_samples), got {args.trunc_m} with n_samples {args.n_samples}")
@@ -1187,7 +1209,7 @@ def run_folder(args):
 def cli(cls, argv, default):
     """tyro's parser, with its errors as one line (`error: ...`) instead of a box of help text."""
     import contextlib
-    import io
+    import difflib
     import tyro
 
     err = io.StringIO()
@@ -1199,6 +1221,13 @@ def cli(cls, argv, default):
             raise
         lines = [l.strip(" │╭╮╰╯─") for l in err.getvalue().splitlines()[1:]]
         message = " ".join(lines[: lines.index("")] if "" in lines else lines) or "bad command line"
+        flags = [f"--{f.replace('_', '-')}" for f in cls.__dataclass_fields__]
+        unknown = [a.split("=")[0] for a in argv if a.startswith("--") and a.split("=")[0] not in flags
+                   and a.split("=")[0].removeprefix("--no-") not in (f[2:] for f in flags)]
+        if message.startswith("Unrecognized options") and unknown:  # tyro lists their values as options too
+            near = {u: difflib.get_close_matches(u, flags, n=1) for u in unknown}
+            message = "unrecognized option" + ("s " if len(unknown) > 1 else " ") + ", ".join(
+                u + (f" (did you mean {near[u][0]}?)" if near[u] else "") for u in unknown)
         raise ValueError(message.removeprefix("Error parsing "))
 
 
@@ -1217,6 +1246,10 @@ def parse_args(argv):
     if args.resume is not None:  # an empty path is refused, not taken for "no --resume"
         ckpt = load_checkpoint(args.resume)
         known = {f for f in Args.__dataclass_fields__}
+        unknown = set(ckpt["args"]) - known - RETIRED_FIELDS
+        if unknown:
+            raise ValueError(f"--resume: {args.resume} was written with settings this flowcritic.py does not have "
+                             f"({', '.join(sorted(unknown))}): continue it with the version that wrote it")
         saved = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["args"].items() if k in known})
         saved = replace(saved, run_dir=None, resume=args.resume)
         args = cli(Args, argv, saved)  # flags not given keep the run's values

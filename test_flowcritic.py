@@ -897,6 +897,47 @@ def test_reward_scaler_running_return_is_checkpointed(tmp_path):
     torch.testing.assert_close(scaler.stats.var, state["var"])
 
 
+def test_a_signal_during_the_first_evaluation_leaves_a_checkpoint_to_resume(tmp_path, monkeypatch):
+    """Ctrl-C while the step-0 evaluation runs: the run stops at step 0 with a checkpoint and a policy, so the
+    resume command it prints works (before, no checkpoint: the folder then refused both a resume and a new run)."""
+    real = fc.evaluate_policy
+
+    def interrupted(*a):
+        os.kill(os.getpid(), signal.SIGINT)  # the Runner's handler notes it; the evaluation finishes
+        return real(*a)
+
+    monkeypatch.setattr(fc, "evaluate_policy", interrupted)
+    s = fc.train(tiny_args(tmp_path, eval_every=128), quiet=True)
+    assert s["stopped_by"] == "SIGINT" and s["global_step"] == 0 and not (tmp_path / "summary.json").exists()
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert (ckpt["iteration"], ckpt["global_step"], len(ckpt["eval_history"])) == (0, 0, 1)
+    monkeypatch.setattr(fc, "evaluate_policy", real)
+    s = fc.train(fc.parse_args(["--resume", str(tmp_path / "checkpoint.pt")]), quiet=True)
+    assert s["global_step"] == 512 and [step for step, _ in s["eval_curve"]] == [0, 128, 256, 384, 512]
+
+
+def test_init_from_another_tasks_actor_of_the_same_widths_warns_in_one_line(tmp_path):
+    # HalfCheetah and Walker2d both observe 17 numbers and take 6 actions: the widths fit, the task does not.
+    assert _run(*tiny_cli(env="HalfCheetah", total_timesteps=128, run_dir=tmp_path / "src")).returncode == 0
+    for source in ("checkpoint.pt", "policy.pt"):
+        p = _run(*tiny_cli(env="Walker2d", total_timesteps=128, init_from=tmp_path / "src" / source,
+                           run_dir=tmp_path / source))
+        assert p.returncode == 0, p.stderr[-2000:]
+        warnings = [l for l in p.stderr.splitlines() if l.startswith("warning: ")]
+        assert warnings == [f"warning: --init-from {tmp_path / 'src' / source} was trained on HalfCheetah, "
+                            f"this run is Walker2d"], p.stderr
+    p = _run(*tiny_cli(env="HalfCheetah", total_timesteps=128, init_from=tmp_path / "src" / "policy.pt",
+                       run_dir=tmp_path / "same"))
+    assert p.returncode == 0 and "warning: " not in p.stderr, p.stderr
+
+
+def test_mistyped_flags_and_envs_get_the_nearest_name():
+    p = _run("--total-timestep", "2048")
+    assert p.stderr == "error: unrecognized option --total-timestep (did you mean --total-timesteps?)\n", p.stderr
+    p = _run("--env", "HalfCheeta")
+    assert p.stderr.startswith("error: unknown env 'HalfCheeta' (did you mean HalfCheetah?); valid: "), p.stderr
+
+
 # ---------------------------------------------------------------- evaluation protocol
 
 def test_evaluation_uses_the_mean_action_and_a_frozen_normaliser():
@@ -2324,6 +2365,13 @@ BAD_CLI = [
     ("flowcritic.py", ["--mirror-coef", "0.1"]),  # Hopper has no left-right mirror
     ("flowcritic.py", ["--mirror-augment"]),
     ("flowcritic.py", ["--env", "CartPole-v1"]),  # discrete actions
+    ("flowcritic.py", ["--num-envs", "2", "--num-steps", "16"]),  # the cpu preset's 32 minibatches of 1 sample
+    ("flowcritic.py", ["--seed", "18446744073709551617"]),
+    ("flowcritic.py", ["--seed", "-1"]),
+    ("flowcritic.py", ["--exp-name", "a/../../x"]),  # a name, not a path out of runs/
+    ("flowcritic.py", ["--run-dir", "/proc/nope"]),  # os.access says yes to root there
+    ("flowcritic.py", ["--resume", "{inputs}/mismatch.pt"]),  # saved settings and weights disagree
+    ("flowcritic.py", ["--resume", "{inputs}/unknown_key.pt"]),  # a setting this version does not have
     ("results/grid.py", ["--tasks", "Nope"]),
     ("results/grid.py", ["--jobs", "two"]),
     ("results/grid.py", ["--steps", "16"]),  # a quick grid into the repository's results/ and runs/grid/
@@ -2345,6 +2393,10 @@ def _bad_inputs(tmp_path_factory):
     (folder / "garbage.pt").write_bytes(b"\x00not a policy" * 100)
     (folder / "notes.txt").write_text("a file, not a folder\n")
     torch.save({"format": fc.CHECKPOINT_FORMAT}, folder / "partial.pt")
+    fc.train(tiny_args(folder / "run", total_timesteps=128), quiet=True)
+    ckpt = torch.load(folder / "run" / "checkpoint.pt", weights_only=True)
+    torch.save({**ckpt, "args": {**ckpt["args"], "critic_hidden": [24, 24]}}, folder / "mismatch.pt")
+    torch.save({**ckpt, "args": {**ckpt["args"], "no_such_setting": 1}}, folder / "unknown_key.pt")
     (folder / "toy.png").mkdir()
     ant_meta = {"format": "flowcritic-policy/1", "env": "Ant", "obs_dim": 105, "act_dim": 8}
     fc.export_policy(str(folder / "ant.pt"), fc.Actor(105, 8, (8,)), fc.Normalizer(105), ant_meta)
