@@ -747,6 +747,8 @@ def write_atomic(path, data):
         with open(tmp, "wb") as f:
             f.write(data)
         os.replace(tmp, path)
+    except OSError as e:  # e.g. a full disk: say which file
+        raise OSError(e.errno, f"cannot write {path}: {e.strerror}") from None
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -1117,8 +1119,7 @@ class Runner:
                       f"python flowcritic.py --resume {self.ckpt_path}", flush=True)
             summary["stopped_by"] = name
             return summary
-        with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
-            json.dump(summary, f)
+        write_atomic(os.path.join(self.run_dir, "summary.json"), json.dumps(summary).encode())
         return summary
 
 
