@@ -1128,6 +1128,66 @@ def test_envs_gymnasium_fallback():
     assert pusher.step(torch.zeros(2, pusher.act_dim))[0].shape == (2, pusher.obs_dim)
 
 
+@pytest.mark.parametrize("name", ["HalfCheetah", "Pusher-v5"])
+def test_envs_refuse_complex_and_non_numeric_actions(name):
+    """A complex action lost its imaginary part in the cast to float (numpy only warns); a bool or string array
+    is no torque either. Integer actions are numbers and step."""
+    env = envs.make(name, 2, **({"num_threads": 1} if name in envs.TASKS else {}))
+    env.reset()
+    for bad in (torch.zeros(2, env.act_dim, dtype=torch.complex64), np.full((2, env.act_dim), 0.5 + 0.5j),
+                np.zeros((2, env.act_dim), dtype=bool), np.full((2, env.act_dim), "0.1"),
+                np.zeros((2, env.act_dim), dtype=object)):
+        with pytest.raises(ValueError, match=r"actions must be real numbers .*got dtype"):
+            env.step(bad)
+    assert env.step(torch.zeros(2, env.act_dim, dtype=torch.int64))[0].shape == (2, env.obs_dim)
+
+
+def test_envs_models_load_as_mujoco_compiles_them_without_the_settotalmass_warning(tmp_path):
+    """envs.load_mjcf gives every task's model field for field as mujoco.MjModel.from_xml_path does (HalfCheetah's
+    <compiler settotalmass> applied by mj_setTotalmass, the compiler's mean mass and inertia kept), and a run leaves
+    no MuJoCo message and no MUJOCO_LOG.TXT behind: not the deprecation warning (HalfCheetah printed it twice per
+    run) nor a diverging env's (MuJoCo's default handler prints it to stdout and appends it to the log)."""
+    def fields(obj):
+        out = {}
+        for k in dir(obj):
+            v = getattr(obj, k) if not k.startswith("_") else None
+            if isinstance(v, (np.ndarray, int, float)) and not isinstance(v, bool):
+                out[k] = np.asarray(v)
+        return out
+
+    for xml in sorted({task.xml for task in envs.TASKS.values()}):
+        ours, ref = envs.load_mjcf(xml), mujoco.MjModel.from_xml_path(xml)
+        for part in ("", "opt", "stat"):
+            a, b = (fields(getattr(m, part) if part else m) for m in (ref, ours))
+            assert a.keys() == b.keys()
+            differ = [k for k in a if a[k].shape != b[k].shape or a[k].tobytes() != b[k].tobytes()]
+            assert not differ, (os.path.basename(xml), part, differ)
+    assert "settotalmass" in open(envs.HalfCheetah.xml).read()  # the attribute is still there to be handled
+    code = ("import sys, torch; sys.path.insert(0, sys.argv[1]); import envs\n"
+            "env = envs.make('HalfCheetah', 2, num_threads=1); env.reset(); env.qvel[0] = 1e30\n"
+            "print(env.step(torch.zeros(2, 6))[4]['unstable'])")
+    p = subprocess.run([sys.executable, "-c", code, str(ROOT)], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0 and p.stdout == "1\n", (p.stdout, p.stderr)
+    assert "settotalmass" not in p.stderr and list(tmp_path.iterdir()) == []
+    assert p.stderr.count("MuJoCo warning: Nan, Inf or huge value in QVEL") == 1, p.stderr  # one line, on stderr
+
+
+def test_envs_batch_larger_than_memory_is_refused_before_it_is_allocated(monkeypatch):
+    """The estimate (mjData's buffer and state row per env) against available memory, in check_make, make and
+    Batch alike; within memory nothing changes."""
+    per_env = envs._mujoco_env_bytes(envs.load_mjcf(envs.Hopper.xml))
+    monkeypatch.setattr(envs, "available_memory", lambda: 100 * per_env)
+    envs.check_make("Hopper", 100)
+    with pytest.raises(ValueError, match=r"Hopper: 101 envs need at least .* more than the .* available"):
+        envs.make("Hopper", 101)
+    with pytest.raises(ValueError, match="MuJoCo batch: 101 envs need at least"):
+        envs.Batch(envs.load_mjcf(envs.Hopper.xml), 101, 1)
+    monkeypatch.setattr(envs, "available_memory", lambda: None)  # unknown: nothing refused on memory
+    with pytest.raises(ValueError, match=r"num_envs must be at most 2147483647"):  # MuJoCo's C int
+        envs.check_make("Hopper", 2**31)
+
+
 # ===================================================================== envs.py: Go2
 
 def _go2_make(name="Go2", n=4, **kw):
@@ -1865,6 +1925,37 @@ def test_deploy_refuses_bad_mjcf(tmp_path):
     assert p.stderr.startswith("error: cannot load MJCF")
 
 
+def test_deploy_refuses_metadata_it_cannot_run_and_a_scene_without_ground(tmp_path):
+    """control_dt 0 ended in a ZeroDivisionError while the error message was built; a negative gain ran; a scene
+    with no floor (or one the feet pass through, or one far below) ran and reported "fell": true, as if the policy
+    had failed. Each is one line on stderr, a nonzero exit and nothing on stdout, before the loop starts."""
+    _untrained_policy(tmp_path / "dt0.pt", control_dt=0)
+    _untrained_policy(tmp_path / "kp.pt", kp=-20.0)
+    _untrained_policy(tmp_path / "torque.pt", torque_limits=[0.0] * 12)
+    policy = _untrained_policy(tmp_path / "policy.pt")
+    (tmp_path / "go2.xml").write_text((GO2_DIR / "go2.xml").read_text())
+    scene = (GO2_DIR / "scene.xml").read_text()
+    floor = '<geom name="floor" size="0 0 0.05" type="plane"'
+    assert scene.count(floor) == 1
+    start = scene.index(floor)
+    (tmp_path / "nofloor.xml").write_text(scene[:start] + scene[scene.index("/>", start) + 2:])
+    (tmp_path / "visual.xml").write_text(scene.replace('contype="1" conaffinity="1"', 'contype="0" conaffinity="0"'))
+    (tmp_path / "low.xml").write_text(scene.replace(floor, floor.replace("type=", 'pos="0 0 -1" type=')))
+    (tmp_path / "same.xml").write_text(scene)  # the shipped scene, from another folder: runs
+    cases = [(["--policy", str(tmp_path / "dt0.pt")], "metadata control_dt must be a finite number of seconds > 0"),
+             (["--policy", str(tmp_path / "kp.pt")], "metadata kp must be a finite number > 0, got -20.0"),
+             (["--policy", str(tmp_path / "torque.pt")], "metadata torque_limits must be 12 numbers > 0")] + [
+        (["--policy", policy, "--xml", str(tmp_path / xml)], "the scene has no ground under the robot")
+        for xml in ("nofloor.xml", "visual.xml", "low.xml")]
+    runs = _run_forked([(DEPLOY, argv + ["--duration", "0.1"], tmp_path, os.environ) for argv, _ in cases]
+                       + [(DEPLOY, ["--policy", policy, "--xml", str(tmp_path / "same.xml"), "--duration", "0.1"],
+                           tmp_path, os.environ)])
+    for (argv, msg), p in zip(cases, runs):
+        assert p.returncode != 0 and p.stdout == "", (argv, p.stdout)
+        assert len(p.stderr.splitlines()) == 1 and p.stderr.startswith("error: ") and msg in p.stderr, (argv, p.stderr)
+    assert runs[-1].returncode == 0 and json.loads(runs[-1].stdout.splitlines()[-1])["fell"] is False, runs[-1].stderr
+
+
 # ===================================================================== results/go2_eval.py
 
 def _eval_args(tmp_path, **kw):
@@ -2131,10 +2222,93 @@ def test_results_table_from_a_synthetic_csv():
 
 def test_grid_report_into_another_folder_leaves_the_readme_alone(tmp_path):
     readme = (ROOT / "README.md").read_bytes()
+    (tmp_path / "runs.csv").write_bytes((ROOT / "results" / "runs.csv").read_bytes())
     p = subprocess.run([sys.executable, str(ROOT / "results" / "grid.py"), "--report", "--out", str(tmp_path)],
                 capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     assert (ROOT / "README.md").read_bytes() == readme
+
+
+def _refused(p, *words):
+    """p ended before any work: nonzero, one line 'error: ...' naming each of words, nothing on stdout."""
+    assert p.returncode != 0 and p.stdout == "", p.stdout
+    assert len(p.stderr.splitlines()) == 1 and p.stderr.startswith("error: "), p.stderr
+    assert all(w in p.stderr for w in words), (words, p.stderr)
+
+
+def _readme_runs(path):
+    """How many runs a README's results block reports."""
+    text = path.read_text()
+    a, b = grid.block_span(text)
+    return grid.runs_in(text[a:b])
+
+
+def test_grid_report_never_rewrites_the_readme_with_fewer_runs_unasked(tmp_path):
+    """A README copy in a temporary --out: runs.csv missing, then truncated, must leave it as it was (the old
+    report rewrote its tables empty, exit 0); --fewer-runs rewrites it; a missing curves.csv is said."""
+    runs = (ROOT / "results" / "runs.csv").read_text().splitlines(keepends=True)
+    outs = {k: tmp_path / k for k in ("missing", "truncated", "asked", "no_curves")}
+    for k, out in outs.items():
+        out.mkdir()
+        (out / "README.md").write_bytes((ROOT / "README.md").read_bytes())
+        if k != "missing":
+            (out / "runs.csv").write_text("".join(runs[:41] if k in ("truncated", "asked") else runs))
+    before = _snapshot(tmp_path)
+    argv = lambda k: ["--report", "--out", str(outs[k]), "--readme", str(outs[k] / "README.md")]
+    missing, truncated, asked, no_curves = _run_forked(
+        [(ROOT / "results" / "grid.py", argv(k) + ["--fewer-runs"] * (k == "asked"), tmp_path, os.environ)
+         for k in outs])
+    _refused(missing, "no runs in", "runs.csv")
+    _refused(truncated, f"reports {_readme_runs(ROOT / 'README.md')}", "--fewer-runs")
+    kept = [p for p in before if p.parent.name in ("missing", "truncated")]
+    assert all(before[p] == (p.stat().st_mtime_ns, p.read_bytes()) for p in kept)
+    assert {p.name for p in outs["missing"].iterdir()} == {"README.md"}  # no figure either
+    assert asked.returncode == 0, asked.stderr
+    assert 0 < _readme_runs(outs["asked"] / "README.md") < _readme_runs(ROOT / "README.md")
+    assert no_curves.returncode == 0 and no_curves.stderr.startswith("warning: ") and "curves.csv" in no_curves.stderr
+    assert len(no_curves.stderr.splitlines()) == 1 and not (outs["no_curves"] / "curves.png").exists()
+
+
+_GOOD_RUN = dict(env="Hopper", critic="flow", variant="cpu", seed="1", steps="256", eval_return="1.5",
+                 train_return="", wall_s="3.0", sps="90", commit="abc1234", cpu="x", bf16="")
+BAD_CSV = [  # (file, its third line (the header, a good row, then this one), words the refusal names)
+    ("runs.csv", ",".join(list(_GOOD_RUN.values())[:6]), ["column train_return: missing"]),  # a cut row
+    ("runs.csv", ",".join({**_GOOD_RUN, "eval_return": "1.2.3"}.values()), ["column eval_return", "not a number"]),
+    ("runs.csv", ",".join({**_GOOD_RUN, "eval_return": "nan"}.values()), ["column eval_return", "finite"]),
+    ("runs.csv", ",".join({**_GOOD_RUN, "seed": "2.0"}.values()), ["column seed", "not an integer"]),
+    ("runs.csv", ",".join({**_GOOD_RUN, "steps": "0"}.values()), ["column steps"]),
+    ("runs.csv", ",".join({**_GOOD_RUN, "wall_s": "-1"}.values()), ["column wall_s"]),
+    ("runs.csv", ",".join({**_GOOD_RUN, "env": "Hoper"}.values()), ["column env", "'Hoper'"]),
+    ("runs.csv", ",".join({**_GOOD_RUN, "critic": "ppo"}.values()), ["column critic"]),
+    ("runs.csv", ",".join({**_GOOD_RUN, "variant": "fast"}.values()), ["column variant"]),
+    ("runs.csv", ",".join({**_GOOD_RUN, "bf16": "yes"}.values()), ["column bf16"]),
+    ("runs.csv", ",".join(_GOOD_RUN.values()) + ",extra", ["13 values"]),
+    ("runs.csv", ",".join(_GOOD_RUN.values()), ["repeats the run of line 2"]),  # one run counted twice
+    ("curves.csv", "Hopper,flow,cpu,1,1e3x,2.0", ["column step"]),
+    ("curves.csv", "Hopper,flow,cpu,1,128,", ["column eval_return"]),  # an evaluation point without a value
+]
+
+
+@pytest.mark.parametrize("mode", ["report", "driver"])
+def test_grid_refuses_a_bad_csv_row_naming_file_line_and_column(tmp_path, mode):
+    """Every row is checked before it counts, in --report and before the driver takes its lock or starts a run:
+    one line (file, line 3, column), nothing written. The old code raised a traceback or counted the row."""
+    cases = []
+    for i, (name, bad, words) in enumerate(BAD_CSV):
+        out = tmp_path / str(i)
+        out.mkdir()
+        good = ",".join(_GOOD_RUN.values()) if name == "runs.csv" else "Hopper,flow,cpu,1,0,1.0"
+        columns = grid.RUN_COLUMNS if name == "runs.csv" else grid.CURVE_COLUMNS
+        (out / name).write_text(",".join(columns) + "\n" + good + "\n" + bad + "\n")
+        if name == "curves.csv":  # a report needs a run
+            (out / "runs.csv").write_text(",".join(grid.RUN_COLUMNS) + "\n" + ",".join(_GOOD_RUN.values()) + "\n")
+        argv = (["--report"] if mode == "report" else ["--only", "main", "--tasks", "Hopper", "--seeds", "1",
+                "--steps", "256", "--extra", " ".join(_GRID_EXTRA), "--runs-dir", str(out / "runs")])
+        cases.append((ROOT / "results" / "grid.py", [*argv, "--out", str(out), "--readme", ""], out, os.environ))
+    before = _snapshot(tmp_path)
+    for p, (name, _, words) in zip(_run_forked(cases), BAD_CSV):
+        _refused(p, f"{name} line 3", *words)
+    assert _snapshot(tmp_path) == before
 
 
 # ===================================================================== results/bench.py
@@ -2190,6 +2364,38 @@ def test_tb_curves_plots_a_runs_log_and_keeps_an_existing_figure(tmp_path):
     typo = subprocess.run([*argv[:-1], str(tmp_path / "other.png"), "--tags", "charts/SPSS"], capture_output=True,
                           text=True)
     assert typo.returncode == 1 and typo.stderr.startswith("error: ") and not (tmp_path / "other.png").exists()
+    # --out without an extension is the .png that matplotlib writes: curves.png is kept (the old code overwrote
+    # it and printed "wrote .../curves"), and a new one is reported by its real name
+    bare, fresh = _run_forked([(script, [str(run), "--out", str(tmp_path / name)], tmp_path, os.environ)
+                               for name in ("curves", "fresh")])
+    _refused(bare, "curves.png exists")
+    assert out.read_bytes() == before
+    assert fresh.returncode == 0 and fresh.stdout.strip() == f"wrote {tmp_path / 'fresh.png'}", fresh.stderr
+
+
+def test_tb_curves_warns_of_a_cut_or_corrupt_event_file(tmp_path):
+    """TensorBoard's reader stops at a partial or corrupt record without a word: each such file gets a warning
+    line, and the figure of what comes before it is still drawn."""
+    run = tmp_path / "run"
+    assert _run(*tiny_cli(total_timesteps=384, eval_every=128, run_dir=run)).returncode == 0
+    events = sorted(run.glob("events.out.tfevents.*"), key=lambda p: p.stat().st_size)
+    cases = []
+    for kind in ("cut", "corrupt"):
+        (tmp_path / kind).mkdir()
+        for e in events:
+            data = bytearray(e.read_bytes())
+            if e == events[-1] and kind == "cut":
+                data = data[:-3]  # the last record's checksum half written
+            elif e == events[-1]:
+                data[-10] ^= 0xFF  # a flipped byte in the last record's payload
+            (tmp_path / kind / e.name).write_bytes(data)
+        cases.append((ROOT / "results" / "tb_curves.py", [str(tmp_path / kind), "--out", str(tmp_path / f"{kind}.png")],
+                      tmp_path, os.environ))
+    for p, why in zip(_run_forked(cases), ("cut short", "corrupt")):
+        assert p.returncode == 0 and p.stdout.startswith("wrote "), p.stderr
+        assert len(p.stderr.splitlines()) == 1 and p.stderr.startswith("warning: ") and why in p.stderr, p.stderr
+        assert events[-1].name in p.stderr
+    assert (tmp_path / "cut.png").exists() and (tmp_path / "corrupt.png").exists()
 
 
 # ===================================================================== results/distribution.py
@@ -2226,7 +2432,25 @@ def test_distribution_script_runs_and_keeps_its_outputs(tmp_path):
     assert "--overwrite" in again.stderr and [f.read_bytes() for f in outputs] == before
 
 
-# ===================================================================== results/go2_tracking.py
+def test_distribution_script_refuses_a_checkpoint_whose_args_do_not_fit_or_whose_task_is_gone(tmp_path):
+    """Saved args that do not fit the weights (another critic width), and an --env-kwargs xml deleted since the
+    run: one line each, nothing written (the old code raised a size-mismatch or a ValueError traceback)."""
+    run = tmp_path / "run"
+    assert _run(*tiny_cli(total_timesteps=128, run_dir=run)).returncode == 0
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    edits = {"mismatch": {"critic_hidden": (32, 32)},
+             "gone": {"env_kwargs": json.dumps({"xml": str(tmp_path / "gone.xml")})}}
+    (tmp_path / "out").mkdir()
+    for name, edit in edits.items():
+        torch.save({**ckpt, "args": {**ckpt["args"], **edit}}, tmp_path / f"{name}.pt")
+    small = ["--states", "2", "--rollouts", "2", "--horizon", "4", "--samples", "8", "--out", str(tmp_path / "out")]
+    cases = [(ROOT / "results" / "distribution.py", ["--ckpt", str(tmp_path / f"{name}.pt"), *small], tmp_path,
+              os.environ) for name in edits]
+    mismatch, gone = _run_forked(cases)
+    _refused(mismatch, "mismatch.pt", "saved args and weights disagree", "size mismatch")
+    _refused(gone, "gone.pt", "no longer builds", "gone.xml")
+    assert not any((tmp_path / "out").iterdir())
+
 
 def test_go2_tracking_script_runs_the_policy_in_the_training_env_and_refuses_bad_input():
     script = str(ROOT / "results" / "go2_tracking.py")
@@ -2276,6 +2500,9 @@ BAD_CLI = [
     ("results/env_bench.py", ["--steps", "2", "--rounds", "3"]),
     ("results/env_bench.py", ["--bench", "--rounds", "0"]),  # envs.py's old --bench is accepted, and checked alike
     ("results/env_bench.py", ["--threads", "two"]),
+    ("results/env_bench.py", ["--num-envs", "99999999999"]),  # more than memory: refused by its estimate
+    ("results/env_bench.py", ["--bench", "--num-envs", "99999999999"]),
+    ("results/env_bench.py", ["--gym-envs", "99999999999"]),  # Gymnasium's SyncVectorEnv, the same
     ("go2_deploy.py", ["--duration", "nan"]),
     ("go2_deploy.py", ["--duration", "0.001"]),  # shorter than one 20 ms control period
     ("go2_deploy.py", ["--cmd", "0.5", "0", "inf"]),
@@ -2324,6 +2551,9 @@ BAD_CLI = [
     ("toy.py", ["--quick", "--out", "{inputs}", "--overwrite"]),  # its toy.png is a folder
     ("toy.py", ["--out", "{inputs}/notes.txt/figures"]),
     ("toy.py", ["--steps", "many"]),
+    ("toy.py", ["--out", "/proc/nope"]),  # writable by os.access as root, yet nothing can be created there
+    ("toy.py", ["--out", ""]),
+    ("toy.py", ["--hidden", "100000", "100000"]),  # ~330 GB of weights and Adam state: refused by its estimate
     ("flowcritic.py", ["--env", "NoSuchEnv"]),
     ("flowcritic.py", ["--critic", "nope"]),
     ("flowcritic.py", ["--n-samples", "1"]),
@@ -2376,14 +2606,20 @@ BAD_CLI = [
     ("results/grid.py", ["--jobs", "two"]),
     ("results/grid.py", ["--steps", "16"]),  # a quick grid into the repository's results/ and runs/grid/
     ("results/grid.py", ["--extra", "--num-envs 2", "--out", "{tmp}"]),  # its runs still in runs/grid/
+    ("results/grid.py", ["--extra", '--env "unclosed', "--out", "{tmp}", "--runs-dir", "{tmp}/runs"]),  # shlex's error
+    ("results/grid.py", ["--report", "--out", "{tmp}"]),  # no runs.csv, no curves.csv: nothing to report
+    ("results/grid.py", ["--report", "--out", "{tmp}", "--readme", "{tmp}/README.md"]),  # no such README
     ("results/go2_tracking.py", ["--cmd", "0.5", "0"]),
     ("results/go2_tracking.py", ["--cmd", "nan", "0", "0"]),
     ("results/go2_tracking.py", ["--env-kwargs", '{"history": 3}']),  # the policy's own history is used
+    ("results/go2_tracking.py", ["--env-kwargs", '{"kp": -20}']),  # envs.make's check, in one line
     ("results/distribution.py", ["--ckpt", "{inputs}/garbage.pt"]),
     ("results/tb_curves.py", ["{tmp}", "--out", "{tmp}/curves.png"]),  # no TensorBoard log in the folder
     ("results/tb_curves.py", ["{tmp}", "--out", "{tmp}/toy.png"]),  # an earlier figure
     ("results/tb_curves.py", ["{tmp}"]),  # no --out
     ("results/tb_curves.py", ["{tmp}", "--out", "{tmp}/no/such/folder.png"]),
+    ("results/tb_curves.py", ["{tmp}", "--out", "{tmp}/toy"]),  # savefig would write toy.png, an earlier figure
+    ("results/tb_curves.py", ["{tmp}", "--out", "{tmp}/curves.v2"]),  # not a format matplotlib writes
 ]
 
 
@@ -2515,6 +2751,22 @@ BAD_MAKE = [  # (env, num_envs, keyword arguments, the error)
     ("InvertedPendulum-v5", 2, {"reset_noise": 0.1}, "unknown keyword reset_noise; valid: .*reset_noise_scale"),
     ("Ant-v5", 2, {"terminate_when_unhealthy": "false"}, "terminate_when_unhealthy must be true or false"),
     ("NoSuchEnv-v0", 2, {}, "unknown env 'NoSuchEnv-v0'"),
+    # gains and scales where only a positive one is a controller (GO2_LIMITS)
+    ("Go2", 2, {"kp": -20}, "kp must be a finite number > 0, got -20.0"),
+    ("Go2", 2, {"kd": -0.5}, "kd must be a finite number >= 0, got -0.5"),
+    ("Go2", 2, {"action_scale": 0}, "action_scale must be a finite number > 0, got 0.0"),
+    ("Go2", 2, {"action_clip": -1}, "action_clip must be a number > 0, got -1.0"),
+    ("Go2", 2, {"spawn_height": 0}, "spawn_height must be a finite number > 0"),
+    ("Go2", 2, {"command_range": [1.0, -0.6, 1.0]}, "command_range must be 3 finite numbers >= 0"),
+    ("Go2", 2, {"zero_command_prob": 1.5}, r"zero_command_prob must be in \[0, 1\], got 1.5"),
+    ("Go2Stairs", 2, {"height_map_res": 0}, "height_map_res must be a finite number > 0, got 0.0"),
+    ("Go2Clutter", 2, {"clutter_radius": -2.5}, "clutter_radius must be a finite number > 0"),
+    # a batch larger than memory, refused by its estimate before anything is allocated (was mjb_makeBatch:
+    # std::bad_alloc, and for a Gymnasium id an endless SyncVectorEnv)
+    ("Hopper", 99999999999, {}, r"99999999999 envs need at least [\d,.]+ GB \(\d+ kB each: MuJoCo's per-env data\), "
+                                r"more than the [\d,.]+ [GM]B of memory available"),
+    ("Go2", 99999999999, {}, "99999999999 envs need at least"),
+    ("Pusher-v5", 99999999999, {}, "99999999999 envs need at least .* each env's MjModel and MjData"),
 ]
 
 

@@ -8,7 +8,8 @@ the critic's units (rewards divided by the run's reward scale), over `--horizon`
 critic's value bootstrapping the rest (gamma^horizon of it) and no time limit. They are compared with
 `--samples` samples of the velocity field per state: std ratio, W1, calibration of the quantiles
 (PIT), and the CoV that the weights of Eq. 26 see (n = 10, as in training). Existing outputs are kept
-unless --overwrite.
+unless --overwrite. A checkpoint whose task no longer builds (its xml gone) or whose saved args do not
+fit its weights is refused in one line, before any rollout.
 """
 import argparse
 import json
@@ -58,14 +59,21 @@ def main():
     torch.manual_seed(a.seed)
     torch.set_num_threads(1)
 
-    env = envs.make(args.env, 16, seed=a.seed + 777, **json.loads(args.env_kwargs))  # the task as trained
-    actor = fc.Actor(env.obs_dim, env.act_dim, args.actor_hidden)
-    actor.load_state_dict(ckpt["actor"])
-    critic = fc.FlowCritic(env.critic_obs_dim, args)
-    critic.load_state_dict(ckpt["critic"])
-    obs_norm, cobs_norm = fc.Normalizer(env.obs_dim), fc.Normalizer(env.critic_obs_dim)
-    obs_norm.load_state_dict(ckpt["obs_norm"])
-    cobs_norm.load_state_dict(ckpt["cobs_norm"])
+    try:
+        env = envs.make(args.env, 16, seed=a.seed + 777, **json.loads(args.env_kwargs))  # the task as trained
+    except (TypeError, ValueError) as e:  # e.g. the run's --env-kwargs xml has gone since
+        sys.exit(f"error: {a.ckpt}: its task no longer builds ({e})")
+    try:  # the networks its saved args describe, with its weights
+        actor = fc.Actor(env.obs_dim, env.act_dim, args.actor_hidden)
+        actor.load_state_dict(ckpt["actor"])
+        critic = fc.FlowCritic(env.critic_obs_dim, args)
+        critic.load_state_dict(ckpt["critic"])
+        obs_norm, cobs_norm = fc.Normalizer(env.obs_dim), fc.Normalizer(env.critic_obs_dim)
+        obs_norm.load_state_dict(ckpt["obs_norm"])
+        cobs_norm.load_state_dict(ckpt["cobs_norm"])
+    except (RuntimeError, TypeError, ValueError) as e:  # torch's message: a title line, then one per mismatch
+        lines = [line.strip() for line in str(e).splitlines() if line.strip()] or [type(e).__name__]
+        sys.exit(f"error: {a.ckpt}: its saved args and weights disagree ({lines[min(1, len(lines) - 1)]})")
     scale = float(torch.sqrt(ckpt["reward_scaler"]["var"][0] + 1e-8)) if args.scale_rewards else 1.0
     nrm = (lambda o: obs_norm(o)) if args.norm_obs else (lambda o: o)
     cnrm = (lambda o: cobs_norm(o)) if args.norm_obs else (lambda o: o)

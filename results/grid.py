@@ -7,12 +7,21 @@ A finished run is one row of results/runs.csv (its evaluations go to results/cur
 run again; an interrupted run resumes from its checkpoint in runs/grid/. Each run is one
 `flowcritic.py` process with --threads 1 (two OpenMP threads per process collapse small matmuls
 when the cores are shared). The report (figures, README table) is rebuilt from the CSVs alone.
+
+Nothing counts unchecked: every CSV row is validated first (its header, types, ranges, a known task,
+critic and variant, integer seeds, no run twice), and a bad one is refused in one line naming the
+file, its line and the column. A report from no runs (runs.csv missing or empty) is refused, and so
+is a README table that would report fewer runs than it does now, unless --fewer-runs: a lost or
+truncated runs.csv must not quietly empty the README. A missing curves.csv is said in one line
+(curves.png is then left as it was).
 """
 import argparse
 import csv
 import fcntl
 import json
+import math
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -65,15 +74,69 @@ def grid(tasks, seeds_main, seeds_base, parts=PARTS):
     return [j for p, part in order if p in parts for j in part]
 
 
-def read_csv(path):
-    if not os.path.isfile(path):
+def _number(v, integer=False, low=0, optional=False):
+    """Why the cell v is not a number >= low (any finite one if low is None; '' or 'None' if optional), or None."""
+    if optional and v in ("", "None"):
+        return None
+    if integer and not re.fullmatch(r"[0-9]+", v):
+        return f"{v!r} is not an integer >= {low}"
+    try:
+        x = float(v)
+    except ValueError:
+        return f"{v!r} is not a number"
+    if not math.isfinite(x) or (low is not None and x < low):
+        return f"{v!r} is not a finite number" + (f" >= {low}" if low is not None else "")
+    return None
+
+
+def _one_of(choices):
+    return lambda v: None if v in choices else f"{v!r} is not one of {', '.join(choices)}"
+
+
+# column -> why a cell is bad (None: good); commit and cpu are free text
+CHECKS = {
+    "env": _one_of(TASKS), "critic": _one_of(tuple(NAMES)), "variant": _one_of(tuple(VARIANTS)),
+    "seed": lambda v: _number(v, integer=True), "steps": lambda v: _number(v, integer=True, low=1),
+    "step": lambda v: _number(v, integer=True),
+    "eval_return": lambda v: _number(v, low=None, optional=True),  # a run without evaluation: ''
+    "train_return": lambda v: _number(v, low=None, optional=True),  # no episode finished: ''
+    "wall_s": _number, "sps": _number, "bf16": _one_of(("", "True", "False")),
+}
+CURVE_CHECKS = {**CHECKS, "eval_return": lambda v: _number(v, low=None)}  # an evaluation point has its value
+
+
+def read_csv(path, columns):
+    """The rows of runs.csv or curves.csv ([] if missing or empty), each checked before it counts: the
+    header must be `columns` (appends write in that order), every cell must pass CHECKS, and no run may
+    appear twice in runs.csv. A bad row ends the program with one line: file, line, column, why."""
+    if not os.path.isfile(path) or os.path.getsize(path) == 0:
         return []
+    rows, seen = [], {}
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        reader = csv.DictReader(f)
+        if reader.fieldnames != list(columns):
+            sys.exit(f"error: {path} line 1: the header is not {','.join(columns)}")
+        checks = CHECKS if columns == RUN_COLUMNS else CURVE_CHECKS
+        for row in reader:
+            where = f"{path} line {reader.line_num}"
+            if None in row:  # DictReader puts the values beyond the header under None
+                n = len(columns)
+                sys.exit(f"error: {where}: {n + len(row[None])} values, the header has {n} columns")
+            for c in columns:
+                why = "missing" if row[c] is None else checks.get(c, lambda v: None)(row[c])
+                if why:
+                    sys.exit(f"error: {where}, column {c}: {why}")
+            if "steps" in columns:  # runs.csv: one row per run, or a run would count as two seeds
+                if key(row) in seen:
+                    sys.exit(f"error: {where} repeats the run of line {seen[key(row)]}"
+                             f" ({' '.join(map(str, key(row)))})")
+                seen[key(row)] = reader.line_num
+            rows.append(row)
+    return rows
 
 
 def append_csv(path, columns, rows):
-    new = not os.path.isfile(path)
+    new = not os.path.isfile(path) or os.path.getsize(path) == 0  # an empty file gets its header too
     with open(path, "a", newline="") as f:
         w = csv.DictWriter(f, columns)
         if new:
@@ -131,7 +194,7 @@ def run_dir_of(job, runs_dir):
 
 
 def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
-    done = {key(r) for r in read_csv(os.path.join(out, "runs.csv"))}
+    done = {key(r) for r in read_csv(os.path.join(out, "runs.csv"), RUN_COLUMNS)}
     todo = [j for j in jobs if j not in done]
     todo.sort(key=lambda j: not os.path.isfile(os.path.join(run_dir_of(j, runs_dir), "checkpoint.pt")))  # resume first
     say(f"{len(jobs) - len(todo)} of {len(jobs)} runs done; {len(todo)} to run, {n_jobs} at a time")
@@ -299,23 +362,49 @@ def plot_ablations(rows, path, task=ABLATION_TASK):
     return True
 
 
-def report(out, readme):
-    rows, curves = read_csv(os.path.join(out, "runs.csv")), read_csv(os.path.join(out, "curves.csv"))
+BEGIN, END = "<!-- results-table:begin -->", "<!-- results-table:end -->"  # the README's block
+
+
+def block_span(text):
+    """(start, end) of what lies between the README's BEGIN and END markers, or None without them."""
+    return (text.index(BEGIN) + len(BEGIN), text.index(END)) if BEGIN in text and END in text else None
+
+
+def runs_in(md):
+    """How many runs a results block reports: the sum of its cells' seed counts, '(n)'."""
+    return sum(int(n) for n in re.findall(r"\((\d+)\)", md))
+
+
+def report(out, readme, fewer_runs=False):
+    """Figures and the README block from the CSVs. Refused, before anything is written: no runs, a README
+    without its markers, or a block that would report fewer runs than it does (unless fewer_runs)."""
+    runs_csv, curves_csv = os.path.join(out, "runs.csv"), os.path.join(out, "curves.csv")
+    rows, curves = read_csv(runs_csv, RUN_COLUMNS), read_csv(curves_csv, CURVE_COLUMNS)
+    if not rows:
+        sys.exit(f"error: no runs in {runs_csv}: nothing to report (run the grid first)")
     md = table(rows) + ("\n\nFlowCritic against each baseline, mean difference and 95 % bootstrap interval "
                         "(resampling seeds):\n\n" + versus(rows))
-    plot_curves(curves, os.path.join(out, "curves.png"))
-    plot_ablations(rows, os.path.join(out, "ablations.png"))
     t1 = [r for r in rows if r["variant"] == "table1"]
     if t1:
         md += "\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(t1 and [
             dict(r, variant="cpu") for r in t1], tasks=TASKS[:2], critics=("flow", "mse"))
-    if readme and os.path.isfile(readme):
+    text = None
+    if readme:
         text = open(readme).read()
-        begin, end = "<!-- results-table:begin -->", "<!-- results-table:end -->"
-        if begin in text and end in text:
-            a, b = text.index(begin) + len(begin), text.index(end)
-            with open(readme, "w") as f:
-                f.write(text[:a] + "\n" + md + "\n" + text[b:])
+        if not block_span(text):
+            sys.exit(f"error: --readme {readme} has no {BEGIN} ... {END} block to rebuild")
+        a, b = block_span(text)
+        if runs_in(md) < runs_in(text[a:b]) and not fewer_runs:
+            sys.exit(f"error: {runs_csv} gives {runs_in(md)} runs, the table in {readme} reports {runs_in(text[a:b])}; "
+                     "pass --fewer-runs to rewrite it anyway")
+        text = text[:a] + "\n" + md + "\n" + text[b:]
+    if not plot_curves(curves, os.path.join(out, "curves.png")):
+        print(f"warning: no cpu-preset points in {curves_csv}{'' if curves else ' (missing or empty)'}: "
+              "curves.png not rebuilt", file=sys.stderr)
+    plot_ablations(rows, os.path.join(out, "ablations.png"))
+    if text is not None:
+        with open(readme, "w") as f:
+            f.write(text)
     say(md)
 
 
@@ -337,9 +426,17 @@ def main():
     p.add_argument("--seeds", type=int, default=5, help="seeds of flow and mse (the baselines get min(3, this))")
     p.add_argument("--only", nargs="+", default=list(PARTS), choices=PARTS, help="parts of the grid to run")
     p.add_argument("--extra", default="", help="extra flowcritic.py flags for new runs (e.g. for a quick test)")
+    p.add_argument("--fewer-runs", action="store_true",
+                   help="rewrite the README table even if it then reports fewer runs than it does now")
     a = p.parse_args()
+    try:
+        extra = shlex.split(a.extra)
+    except ValueError as e:  # an unclosed quote
+        sys.exit(f"error: --extra {a.extra!r}: {e}")
     if a.readme is None:  # another --out is another grid: it must not rewrite this repository's table
         a.readme = os.path.join(ROOT, "README.md") if os.path.abspath(a.out) == os.path.join(ROOT, "results") else ""
+    if a.readme and not os.path.isfile(a.readme):
+        sys.exit(f"error: --readme {a.readme} is not a file")
     if a.jobs < 1 or a.steps < 1 or a.seeds < 1:
         sys.exit("error: --jobs, --steps and --seeds must be >= 1")
     repo = {os.path.join(ROOT, "results"), os.path.join(ROOT, "runs", "grid")}
@@ -349,6 +446,8 @@ def main():
                  f"give them their own --out and --runs-dir")
     if not os.path.isdir(a.out) or not os.access(a.out, os.W_OK):
         sys.exit(f"error: --out {a.out} is not a writable folder")
+    for name, columns in (("runs.csv", RUN_COLUMNS), ("curves.csv", CURVE_COLUMNS)):
+        read_csv(os.path.join(a.out, name), columns)  # a bad row is refused before the lock or any run
     if not a.report:
         lock = open(os.path.join(a.out, ".grid.lock"), "w")
         try:
@@ -356,8 +455,8 @@ def main():
         except OSError:
             sys.exit(f"error: another grid.py is running on {a.out}")
         jobs = grid(tuple(a.tasks), range(1, a.seeds + 1), range(1, min(3, a.seeds) + 1), a.only)
-        run_grid(jobs, a.out, a.runs_dir, a.steps, shlex.split(a.extra), a.jobs)
-    report(a.out, a.readme)
+        run_grid(jobs, a.out, a.runs_dir, a.steps, extra, a.jobs)
+    report(a.out, a.readme, a.fewer_runs)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,10 @@ One column per tag (--tags; by default the evaluation return and the Go2 tasks' 
 those of them that the runs log), two rows: against env steps, then against minutes since the run's first logged
 point (TensorBoard's wall time of each point; a resumed run's pause shows as a jump). Needs tensorboard and
 matplotlib (requirements.txt).
+
+--out is the file written: without an extension it gets matplotlib's (.png), and an existing one is never
+overwritten. An event file that ends in a partial record or holds a damaged one (TensorBoard reads up to it
+without a word) gets a warning line: the figure then lacks that file's later points.
 """
 import argparse
 import glob
@@ -18,11 +22,30 @@ from grid import OneLineParser  # one-line errors without importing torch or muj
 TAGS = ("eval/episodic_return", "rewards/tracking_lin_vel", "rewards/tracking_ang_vel", "env/clutter_level")
 
 
+def damage(path):
+    """Why TensorBoard's reader stops before the end of an event file (a partial or corrupt record), or None."""
+    from tensorboard.compat.tensorflow_stub import errors
+    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import PyRecordReader_New
+    reader, n = PyRecordReader_New(path), 0
+    while True:
+        try:
+            reader.GetNext()  # checks each record's length and both checksums, as the accumulator's reader
+        except errors.OutOfRangeError:  # the end, at a record boundary
+            return None
+        except errors.DataLossError as e:
+            return f"record {n + 1} is {'cut short' if 'truncated' in e.message else 'corrupt (checksum)'}"
+        n += 1
+
+
 def scalars(run, tags):
-    """{tag: (steps, minutes, values)} from every event file in the run folder, in step order."""
+    """{tag: (steps, minutes, values)} from every event file in the run folder, in step order; a warning line
+    for each file that cannot be read to its end."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     points = {t: {} for t in tags}
     for path in sorted(glob.glob(os.path.join(run, "events.out.tfevents.*"))):
+        why = damage(path)
+        if why:
+            print(f"warning: {path}: {why}; its points after that are not drawn", file=sys.stderr)
         acc = EventAccumulator(path, size_guidance={"scalars": 0})
         acc.Reload()
         for t in tags:
@@ -43,6 +66,16 @@ def main():
     args = p.parse_args()
     labels = args.labels or [os.path.basename(os.path.normpath(r)) for r in args.runs]
     missing = [r for r in args.runs if not glob.glob(os.path.join(r, "events.out.tfevents.*"))]
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.backend_bases import FigureCanvasBase
+    ext = os.path.splitext(args.out)[1][1:].lower()
+    if not ext:  # savefig would add its default extension: check and report that file
+        args.out += "." + matplotlib.rcParams["savefig.format"]
+    elif ext not in FigureCanvasBase.get_supported_filetypes():
+        sys.exit(f"error: --out {args.out}: matplotlib cannot write .{ext} "
+                 f"(it writes {', '.join(sorted(FigureCanvasBase.get_supported_filetypes()))})")
     if os.path.exists(args.out):
         sys.exit(f"error: {args.out} exists; name another --out")
     if not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
@@ -51,9 +84,6 @@ def main():
         sys.exit(f"error: no TensorBoard log in {missing[0]}")
     if len(labels) != len(args.runs):
         sys.exit(f"error: {len(labels)} labels for {len(args.runs)} runs")
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     data = [scalars(r, args.tags or TAGS) for r in args.runs]
     absent = [t for t in args.tags or () if not any(t in d for d in data)]
     if absent:
