@@ -15,6 +15,7 @@ import glob
 import inspect
 import numbers
 import os
+import sys
 
 import gymnasium as gym
 import mujoco
@@ -22,6 +23,54 @@ import numpy as np
 import torch
 
 GYM_ASSETS = os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets")
+
+_WARNED = set()
+
+
+def _mujoco_warning(message):
+    """MuJoCo's warnings to stderr, each text once per process (its "Time = ..." aside): MuJoCo's default
+    handler prints them to stdout (into go2_deploy's JSON) and appends them to a MUJOCO_LOG.TXT in the working
+    directory, one per env and episode that diverges (the envs count those in info["unstable"])."""
+    key = message.split(" Time = ")[0]
+    if key not in _WARNED:
+        _WARNED.add(key)
+        sys.stderr.write(f"MuJoCo warning: {message}\n")
+
+
+if mujoco.get_mju_user_warning() is None:  # a handler the user installed stays
+    mujoco.set_mju_user_warning(_mujoco_warning)
+
+
+def load_mjcf(path):
+    """The MjModel mujoco.MjModel.from_xml_path(path) compiles, field for field, without MuJoCo's deprecation
+    warning for <compiler settotalmass> (Gymnasium's half_cheetah.xml has it), which printed twice per run and
+    appended to a MUJOCO_LOG.TXT in the working directory. As the warning suggests, the model compiles without
+    the attribute and mj_setTotalmass and mj_setConst then scale it; the compiler's mean mass and inertia
+    (stat.meanmass, stat.meaninertia: the solver's scale) are the scaled model's, computed here as the compiler
+    does. test_flowcritic.py checks every model field against from_xml_path."""
+    try:
+        spec = mujoco.MjSpec.from_file(path)
+        total = spec.compiler.settotalmass
+        if total <= 0:
+            return spec.compile()
+        spec.compiler.settotalmass = -1
+        model = spec.compile()
+    except ValueError:
+        return mujoco.MjModel.from_xml_path(path)  # raises MuJoCo's own message (a parse error names its line)
+    mujoco.mj_setTotalmass(model, total)
+    data = mujoco.MjData(model)
+    mujoco.mj_setConst(model, data)
+    mujoco.mj_forward(model, data)  # the mass matrix at qpos0
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, full)
+    inertia, mass = 0.0, 0.0
+    for i in range(model.nv):  # summed in order, as the compiler's loops
+        inertia += full[i, i]
+    for b in range(1, model.nbody):
+        mass += model.body_mass[b]
+    model.stat.meaninertia = inertia / model.nv if model.nv else 1.0
+    model.stat.meanmass = mass / (model.nbody - 1) if model.nbody > 1 else 1.0
+    return model
 # MuJoCo's own divergence checks; on any of these it has already reset the mjData behind our back.
 UNSTABLE_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                                        mujoco.mjtWarning.mjWARN_BADQACC)]
@@ -73,6 +122,7 @@ class Batch:
         if Batch.lib is None:
             Batch.lib = _libmujoco()
         self.model, self.num_envs = model, num_envs
+        check_memory("MuJoCo batch", num_envs, _mujoco_env_bytes(model), "MuJoCo's per-env data")
         config = _BatchConfig()
         self.lib.mjb_defaultConfig(ctypes.byref(config))
         config.nthread, config.persistent = nthread, 1
@@ -209,6 +259,51 @@ def _check_common(where, num_envs, seed, device):
         raise ValueError(f"{where}: device {device} requested, but CUDA is not available")
 
 
+def available_memory():
+    """Bytes this process can still allocate: /proc/meminfo's MemAvailable, or less where a cgroup (a container's
+    memory limit) leaves less; None where neither can be read (then nothing is refused on memory)."""
+    free = []
+    try:
+        with open("/proc/meminfo") as f:
+            free += [int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")]
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        with open("/sys/fs/cgroup/memory.max") as f, open("/sys/fs/cgroup/memory.current") as g:
+            limit = f.read().strip()
+            if limit != "max":
+                free.append(int(limit) - int(g.read()))
+    except (OSError, ValueError):
+        pass
+    return min(free) if free else None
+
+
+def _gb(n):
+    return f"{n / 1e9:,.1f} GB" if n >= 1e8 else f"{n / 1e6:,.1f} MB"
+
+
+MAX_ENVS = 2**31 - 1  # MuJoCo's batch counts its envs in a C int
+
+
+def check_memory(where, num_envs, per_env, what):
+    """ValueError (one line) if num_envs copies of per_env bytes cannot fit in available_memory(), before anything
+    is allocated: what a batch that large ended in was MuJoCo's `mjb_makeBatch: std::bad_alloc`, or the OOM killer.
+    per_env is a lower bound (what `what` names), so a batch refused here could never have run."""
+    need, free = num_envs * per_env, available_memory()
+    if free is not None and need > free:
+        raise ValueError(f"{where}: {num_envs} envs need at least {_gb(need)} ({per_env / 1e3:,.0f} kB each: {what}), "
+                         f"more than the {_gb(free)} of memory available")
+    if num_envs > MAX_ENVS:
+        raise ValueError(f"{where}: num_envs must be at most {MAX_ENVS} (MuJoCo counts envs in a C int), "
+                         f"got {num_envs}")
+
+
+def _mujoco_env_bytes(model):
+    """A lower bound on one batched env's memory: its mjData's buffer (model-sized arrays; the arena for contacts
+    and constraints comes on top) and its row of the batch's state."""
+    return mujoco.MjData(model).nbuffer + 8 * mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_INTEGRATION)
+
+
 AT_LEAST_1 = (lambda v: v >= 1, ">= 1")  # a limit (MujocoVecEnv.limits)
 
 
@@ -247,6 +342,17 @@ def _state_rows(where, name, x, shape):
     if x.shape != tuple(shape):
         raise ValueError(f"{where}: {name} must have shape {tuple(shape)}, got {x.shape}")
     return x
+
+
+def _action_rows(where, actions, shape):
+    """actions (tensor or array) as float64 numpy of exactly `shape`. Real numbers only: a complex action would
+    lose its imaginary part in the cast (numpy only warns), a bool or string array is no torque."""
+    a = actions.detach().cpu().numpy() if isinstance(actions, torch.Tensor) else np.asarray(actions)
+    if a.dtype.kind not in "iuf":
+        raise ValueError(f"{where}: actions must be real numbers (a float or integer array), got dtype {a.dtype}")
+    if a.shape != tuple(shape):
+        raise ValueError(f"{where}: actions must have shape {tuple(shape)}, got {a.shape}")
+    return a.astype(np.float64)
 
 
 # ---------------------------------------------------------------- batched env base
@@ -302,6 +408,9 @@ class MujocoVecEnv:
                 raise ValueError(f"{where}: {k} must be {must}, got {options[k]}")
         if "xml" in options:
             cls._check_xml(where, options["xml"])
+        xml = options.get("xml", cls.xml)
+        if xml:  # Batch checks again with the task's own model (its additions, e.g. obstacles, come on top)
+            check_memory(where, num_envs, _mujoco_env_bytes(load_mjcf(xml)), "MuJoCo's per-env data")
         return options
 
     @classmethod
@@ -310,12 +419,12 @@ class MujocoVecEnv:
         if not os.path.isfile(xml):
             raise ValueError(f"{where}: xml {xml!r} is not a file")
         try:
-            model = mujoco.MjModel.from_xml_path(xml)
+            model = load_mjcf(xml)
         except ValueError as e:
             raise ValueError(f"{where}: xml {xml!r} does not load: {' '.join(str(e).split())}") from None
         names = lambda m: ([m.joint(j).name for j in range(m.njnt) if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE],
                            m.nu)
-        (joints, nu), (want, want_nu) = names(model), names(mujoco.MjModel.from_xml_path(cls.xml))
+        (joints, nu), (want, want_nu) = names(model), names(load_mjcf(cls.xml))
         if (len(joints), nu) != (len(want), want_nu):
             raise ValueError(f"{where}: xml {xml!r} is another robot: {len(joints)} joints and {nu} actuators, "
                              f"the task's {len(want)} and {want_nu}")
@@ -352,7 +461,7 @@ class MujocoVecEnv:
         self.obs_dim, self.critic_obs_dim = (o.shape[1] for o in self._observe())
 
     def load_model(self):
-        return mujoco.MjModel.from_xml_path(self.xml)
+        return load_mjcf(self.xml)
 
     def setup(self, seed):
         """The task's own state (buffers, generators), once the options and the batch are in place."""
@@ -462,10 +571,7 @@ class MujocoVecEnv:
         return self._t(self._observe()[0])
 
     def _check_action(self, actions):
-        a = actions.detach().cpu().numpy() if isinstance(actions, torch.Tensor) else np.asarray(actions)
-        if a.shape != (self.num_envs, self.act_dim):
-            raise ValueError(f"{self.name}: actions must have shape ({self.num_envs}, {self.act_dim}), got {a.shape}")
-        a = a.astype(np.float64)
+        a = _action_rows(self.name, actions, (self.num_envs, self.act_dim))
         if not np.isfinite(a).all():
             bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
             raise ValueError(f"{self.name}: non-finite actions in rows {bad[:10].tolist()}")
@@ -702,11 +808,15 @@ class GymnasiumVecEnv:
                 if all(isinstance(space, gym.spaces.Box) for space in spaces):
                     probe.reset(seed=seed)
                     probe.step(probe.action_space.sample())
+                model = getattr(probe.unwrapped, "model", None)
+                per_env = model.nbuffer + mujoco.MjData(model).nbuffer if isinstance(model, mujoco.MjModel) else 0
         except Exception as e:
             raise ValueError(f"{name}: Gymnasium refuses {kwargs or 'it'}: {type(e).__name__}: "
                              f"{' '.join(str(e).split())}") from None
         if not all(isinstance(space, gym.spaces.Box) for space in spaces):
             raise ValueError(f"{name}: only Box observation and action spaces are supported")
+        if per_env:  # every env of Gymnasium's vector env holds its own MjModel and MjData
+            check_memory(name, num_envs, per_env, "each env's MjModel and MjData")
         return kwargs
 
     def __init__(self, name, num_envs, seed=0, device="cpu", **kwargs):
@@ -762,12 +872,10 @@ class GymnasiumVecEnv:
 
     def step(self, actions):
         self._check_open()
-        a = actions.detach().cpu().numpy() if isinstance(actions, torch.Tensor) else np.asarray(actions)
-        if a.shape != (self.num_envs, self.act_dim):
-            raise ValueError(f"{self.name}: actions must have shape ({self.num_envs}, {self.act_dim}), got {a.shape}")
+        a = _action_rows(self.name, actions, (self.num_envs, self.act_dim))
         if not np.isfinite(a).all():
             raise ValueError(f"{self.name}: non-finite actions")
-        a = np.clip(a.astype(np.float64), self._low, self._high).astype(self.envs.single_action_space.dtype)
+        a = np.clip(a, self._low, self._high).astype(self.envs.single_action_space.dtype)
         if not self._seeded:  # Gymnasium refuses to step before a reset; the built-in tasks start at qpos0
             self.reset()
         obs, reward, terminated, truncated, infos = self.envs.step(a)
@@ -909,12 +1017,22 @@ def go2_default_config():
 
 
 FINITE_POSITIVE = (lambda v: 0 < v < np.inf, "a finite number > 0")
+FINITE_NON_NEGATIVE = (lambda v: 0 <= v < np.inf, "a finite number >= 0")
+PROBABILITY = (lambda v: 0 <= v <= 1, "in [0, 1]")
 GO2_LIMITS = {  # option: (test, what the error says it must be), beyond the default's type
+    # the PD law and the action's map: a gain of 0 or less, or a non-positive scale or clip, is no controller
+    "kp": FINITE_POSITIVE, "kd": FINITE_NON_NEGATIVE, "action_scale": FINITE_POSITIVE,
+    "action_clip": (lambda v: v > 0, "a number > 0"),
+    "push_velocity": FINITE_NON_NEGATIVE, "spawn_height": FINITE_POSITIVE,
+    "max_roll": (lambda v: v > 0, "a number > 0"), "max_pitch": (lambda v: v > 0, "a number > 0"),
+    "command_range": (lambda v: bool(np.all((0 <= v) & (v < np.inf))),
+                      "3 finite numbers >= 0 (|vx|, |vy|, |yaw rate|)"),
+    "zero_command_prob": PROBABILITY,
     "command_resample_steps": AT_LEAST_1, "push_interval_steps": AT_LEAST_1, "history": AT_LEAST_1,
     "tracking_sigma": FINITE_POSITIVE, "foot_height_target": FINITE_POSITIVE, "feet_air_time_target": FINITE_POSITIVE,
     "gait_frequency": (lambda v: 0 <= v < np.inf, "a finite number >= 0 (0: no clock)"),
     "gait_swing_hold": (lambda v: 0 <= v < 1, "in [0, 1)"),
-    "randomize_corner_prob": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    "randomize_corner_prob": PROBABILITY,
 }
 
 
@@ -1399,6 +1517,7 @@ class Go2Stairs(Go2):
     sees a 7 x 5 grid of terrain heights around the robot (x -0.4..0.8 m, y -0.3..0.3 m, yaw-aligned)."""
 
     xml = os.path.join(GO2_ASSETS, "scene_stairs.xml")
+    limits = {**Go2.limits, "height_map_res": FINITE_POSITIVE}
     _curriculum = ("level",)
 
     @classmethod
@@ -1500,7 +1619,8 @@ class Go2Clutter(Go2):
     asked for less than 1 m leave the level as it is. clutter_levels = 1: every obstacle at full height."""
 
     fields = Go2.fields + ("mocap_pos", "mocap_quat")  # the obstacles' poses, per env
-    limits = {**Go2.limits, "clutter_levels": AT_LEAST_1, "init_max_level": (lambda v: v >= 0, ">= 0")}
+    limits = {**Go2.limits, "clutter_levels": AT_LEAST_1, "init_max_level": (lambda v: v >= 0, ">= 0"),
+              "clutter_radius": FINITE_POSITIVE, "clutter_clear": FINITE_NON_NEGATIVE}
     _curriculum = ("level",)
 
     @classmethod

@@ -40,6 +40,7 @@ ROLL_LIMIT = 0.8  # rad; beyond this, or PITCH_LIMIT, or below MIN_BASE_HEIGHT: 
 PITCH_LIMIT = 1.0  # the training env's termination limits (unitree_rl_gym)
 MIN_BASE_HEIGHT = 0.15  # m above the floor; on stairs above the lowest tread under the hips (height_on_stairs)
 DAMPING_KD = 1.0  # N*m*s/rad; damping mode is kp = 0 with this kd, as in Unitree's damping mode
+GROUND_GAP = 0.05  # m: the scene's ground must lie within this below the robot's start (check_ground)
 FALL_HOLD_S = 1.0  # keep simulating this long in damping mode after a fall, then stop
 TRANSIENT_S = 1.0  # left out of each command segment's statistics
 HEADING_HOLD_GAIN, HEADING_HOLD_MAX = 0.5, 1.0  # --heading-hold: legged_gym's heading command; Go2's yaw range
@@ -201,6 +202,15 @@ def load_policy(path):
     return policy, meta
 
 
+METADATA_LIMITS = {  # metadata field: (test, what the error says it must be), as envs.GO2_LIMITS for the same fields
+    "kp": (lambda v: 0 < v < math.inf, "a finite number > 0"),
+    "kd": (lambda v: 0 <= v < math.inf, "a finite number >= 0"),
+    "action_scale": (lambda v: 0 < v < math.inf, "a finite number > 0"),
+    "action_clip": (lambda v: v > 0, "a number > 0"),
+    "control_dt": (lambda v: 0 < v < math.inf, "a finite number of seconds > 0"),
+}
+
+
 def check_metadata(meta):
     """Raise KeyError (a missing field) or ValueError on metadata that go2_deploy cannot run with."""
     for key in ("obs_dim", "act_dim", "joint_names", "default_joint_pos", "kp", "kd", "torque_limits",
@@ -211,8 +221,14 @@ def check_metadata(meta):
         raise ValueError("joint_names are not the 12 Go2 joints in the order FL, FR, RL, RR x hip, thigh, calf")
     if meta["act_dim"] != 12 or any(np.shape(meta[k]) != (12,) for k in ("default_joint_pos", "torque_limits")):
         raise ValueError("act_dim, default_joint_pos and torque_limits must all have 12 entries")
-    [float(meta[k]) for k in ("kp", "kd", "action_scale", "action_clip", "control_dt")]
-    np.asarray(meta["default_joint_pos"] + meta["torque_limits"], dtype=np.float64)
+    # The PD law and the control rate: 1 / control_dt is the policy rate, a gain or scale of 0 or less no controller.
+    for key, (ok, must) in METADATA_LIMITS.items():
+        if not ok(float(meta[key])):  # float(): TypeError or ValueError on a non-number
+            raise ValueError(f"{key} must be {must}, got {meta[key]!r}")
+    if not np.all(np.isfinite(np.asarray(meta["default_joint_pos"], dtype=np.float64))):
+        raise ValueError("default_joint_pos must be 12 finite numbers")
+    if not np.all(np.asarray(meta["torque_limits"], dtype=np.float64) > 0):
+        raise ValueError("torque_limits must be 12 numbers > 0 (N m)")
     for term in meta["obs_terms"]:
         if term["name"] not in OBS_TERM_DIMS:
             raise ValueError(f"observation term {term['name']!r} is not available on the robot "
@@ -428,6 +444,26 @@ def build_scene(args, seed):
         raise DeployError(f"cannot load MJCF {args.xml}: {' '.join(str(e).split())}")
 
 
+def check_ground(args, model, robot, default_q):
+    """DeployError unless something the robot's feet collide with lies under it where it starts: robot.stand puts
+    its lowest point 1 mm above z = 0, where the scene's floor is. A scene without one ran, the robot fell through
+    the world and the run reported a fall, as if the policy had failed."""
+    data = mujoco.MjData(model)
+    robot.stand(model, data, default_q)
+    g = robot.collision_geoms
+    bottom = np.min(data.geom_xpos[g, 2] - model.geom_rbound[g])  # below every robot geom: the ray misses them
+    start = np.array([*data.xpos[robot.base, :2], bottom])
+    hit = np.array([-1], dtype=np.int32)
+    dist = mujoco.mj_ray(model, data, start, np.array([0.0, 0.0, -1.0]), None, 1, -1, hit)
+    feet = robot.feet or g
+    h = int(hit[0])
+    collides = h >= 0 and any(model.geom_contype[h] & model.geom_conaffinity[f]
+                              or model.geom_contype[f] & model.geom_conaffinity[h] for f in feet)
+    if not (collides and 0 <= dist <= GROUND_GAP):
+        raise DeployError(f"MJCF {args.xml}: the scene has no ground under the robot (nothing its feet collide with "
+                          f"within {GROUND_GAP * 100:g} cm below where it starts, at z = 0; add a floor)")
+
+
 def height_on_stairs(robot, data, step_under, rise):
     """The base's height above the lowest tread under its four hips, for the fall check. Not the tread under
     the base's centre: walking up, with the centre just past a riser's edge and the hind hips still behind
@@ -564,6 +600,7 @@ def simulate(args, policy, meta, seed=0, quiet=False, extras=None):
     robot = Go2(model, meta["torque_limits"])
     extras.edit_model(model, robot)
     data = mujoco.MjData(model)
+    check_ground(args, model, robot, np.asarray(meta["default_joint_pos"], dtype=np.float64))
     control_dt = float(meta["control_dt"])
     decimation = round(control_dt * args.physics_hz)
     if decimation < 1 or abs(decimation / args.physics_hz - control_dt) > 1e-9:

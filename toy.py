@@ -19,6 +19,7 @@ import math
 import os
 import signal
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, replace
 
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+import envs  # available_memory() (flowcritic imports it anyway)
 from flowcritic import (VelocityField, cli, coefficient_of_variation, flow_matching_loss, flow_path, mlp,
                         sample_returns, truncated_mean)
 
@@ -135,6 +137,13 @@ def check_args(args):
         raise ValueError(f"--grid {args.grid} puts no state in the {' and '.join(empty)} region; use an odd grid >= 5")
     if importlib.util.find_spec("matplotlib") is None:
         raise ValueError("toy.py draws its figure with matplotlib: pip install matplotlib")
+    need, free = memory_estimate(args), envs.available_memory()
+    if free is not None and need > free:
+        raise ValueError(f"the two critics need about {need / 1e9:,.1f} GB (weights, gradients and Adam's moments at "
+                         f"--hidden {' '.join(map(str, args.hidden))}, activations at --batch-size, --grid and "
+                         f"--n-samples), more than the {free / 1e9:,.1f} GB of memory available")
+    if not args.out:  # os.path.join("", "toy.png") is the current folder's, and makedirs("") fails after training
+        raise ValueError("--out must name a folder (got an empty string); use --out . for the current one")
     path = os.path.join(args.out, "toy.png")
     if os.path.exists(path) and not os.path.isfile(path):
         raise ValueError(f"{path} is not a file; choose another --out")
@@ -143,9 +152,34 @@ def check_args(args):
     folder = args.out
     while not os.path.exists(folder):  # the nearest existing folder on the way must take the new ones
         folder = os.path.dirname(os.path.abspath(folder))
-    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+    if not os.path.isdir(folder) or not can_create_in(folder):
         raise ValueError(f"--out {args.out}: {folder} is not a writable folder")
     return args
+
+
+def can_create_in(folder):
+    """Whether a file can be created in folder, tried: os.access says yes as root even where nothing can be
+    created (/proc, a read-only mount). The probe file is removed at once."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".toy-probe-")
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(probe)
+    return True
+
+
+def memory_estimate(args):
+    """Bytes the run needs at least, float32: both critics' weights with their gradients and Adam's two moments,
+    the training minibatch's activations, and the evaluation's (sample_returns runs 256 grid states at a time,
+    each with max(n, EXTRA_N) samples; the point critic sees the whole grid at once)."""
+    h = list(args.hidden)
+    params = lambda widths: sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:]))  # noqa: E731
+    weights = params([2, *h, 1]) + params([4, *h, 1])
+    train = 2 * 3 * args.batch_size * sum(h)  # per net: pre-activation, ReLU output and its gradient
+    states = args.grid**2
+    evaluation = 3 * min(states, 256) * max(args.n_samples, EXTRA_N) * max(h) + 2 * states * max(h)
+    return 4 * (4 * weights + train + evaluation)
 
 
 # ----------------------------------------------------------------------------- training

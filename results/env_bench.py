@@ -142,6 +142,12 @@ def main():
     args = p.parse_args()
     if args.steps < args.rounds:
         p.error(f"--steps {args.steps} is less than --rounds {args.rounds} (each round times steps / rounds)")
+    try:  # envs.py's checks before any work: a batch larger than memory is refused by its estimate, in one line
+        envs.check_make(args.env, args.num_envs, num_threads=args.threads)
+        if f"{args.env}-v5" in gym.registry:  # Gymnasium's SyncVectorEnv of --gym-envs
+            envs.check_make(f"{args.env}-v5", args.gym_envs)
+    except ValueError as e:
+        p.error(str(e))
     bench(args.env, args.num_envs, args.steps, args.gym_envs, args.threads, args.rounds)
 
 
