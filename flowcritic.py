@@ -23,6 +23,7 @@ import json
 import math
 import os
 import signal
+import subprocess
 import sys
 import tempfile
 import threading
@@ -64,7 +65,8 @@ class Args:
     learning_rate: float = 5e-4
     """Adam learning rate of both the actor and the critic optimiser (Table I: 5e-4)"""
     anneal_lr: bool = False
-    """anneal both learning rates linearly to 0 over the run (CleanRL; not in Table I)"""
+    """anneal both learning rates linearly to 0 over the run (CleanRL; not in Table I); a resume that changes
+    --total-timesteps re-bases the line at the rate it had reached, so the rate never jumps"""
     gamma: float = 0.99
     """discount factor"""
     gae_lambda: float = 0.95
@@ -310,6 +312,20 @@ def cov_weights(kappa, alpha):
     return w * (w.numel() / w.sum())
 
 
+WEIGHT_STATS = ("p5", "p50", "p95", "min", "max", "off_5pct", "cov_p50", "cov_p95")
+
+
+def weight_spread(weights, kappa):
+    """How much the batch's weights weight: their 5th/50th/95th percentiles, min, max, the share more than 5 %
+    from 1, and the CoV's median and 95th percentile (NaN for critics without a CoV). At alpha 0.1 and a CoV
+    of 0.01 every w sits within 0.1 % of 1: these say whether Eq. 26 acts at all."""
+    q = torch.quantile(weights.float(), torch.tensor([0.05, 0.5, 0.95], device=weights.device))
+    c = torch.quantile(kappa.float(), torch.tensor([0.5, 0.95], device=kappa.device)) if kappa is not None else None
+    values = [*q.tolist(), weights.min().item(), weights.max().item(), ((weights - 1).abs() > 0.05).float().mean().item(),
+              *(c.tolist() if c is not None else [float("nan")] * 2)]
+    return dict(zip(WEIGHT_STATS, values))
+
+
 def gae(rewards, values, next_values, terminated, dones, gamma, lam):
     """Generalised advantage sum_l (gamma lam)^l delta_{t+l} over the rollout (Eq. 24).
 
@@ -481,8 +497,9 @@ def bf16_is_faster(hidden, obs_dim, states=1024, n=10):
 
     bf16 pays on CPUs with AMX or avx512_bf16 at wide fields and is slower elsewhere; CPUs also round
     bf16 differently, so the choice is made (and reported) per machine rather than fixed."""
-    field = VelocityField(obs_dim, hidden)
-    obs, eps = torch.randn(states, obs_dim), torch.randn(states, n)
+    with torch.random.fork_rng(devices=[]):  # the run's generator untouched: every critic starts the same actor
+        field = VelocityField(obs_dim, hidden)
+        obs, eps = torch.randn(states, obs_dim), torch.randn(states, n)
     times = {}
     with torch.inference_mode():
         for dtype in (torch.float32, torch.bfloat16):
@@ -522,6 +539,16 @@ class RewardScaler:
 
 
 # ----------------------------------------------------------------------------- training (Algorithm 1)
+
+def annealed_lr(lr, iteration, num_iterations, rebase=None):
+    """CleanRL's linear anneal to 0 at the run's end. rebase = (iteration i0, rate r0): a resume changed the run's
+    length at i0, so the line runs from r0 there to 0 at the new end instead of jumping to where a run of the
+    new length would have been."""
+    if rebase is None:
+        return lr * (1 - (iteration - 1) / num_iterations)
+    i0, r0 = rebase
+    return r0 * (num_iterations + 1 - iteration) / (num_iterations + 1 - i0)
+
 
 def mirror_terms(actor, norm, raw_obs, act, old_logp, logratio, adv, weights, dist, mirror, args):
     """rsl_rl's two symmetry tools, not in the paper, for tasks with a left-right mirror M (the Go2 tasks).
@@ -595,7 +622,7 @@ def train(args, quiet=False):
             run.begin_iteration()
             if args.anneal_lr:
                 for opt in (actor_opt, critic_opt):
-                    opt.param_groups[0]["lr"] = args.learning_rate * (1 - (iteration - 1) / (args.total_timesteps // batch_size))
+                    opt.param_groups[0]["lr"] = annealed_lr(args.learning_rate, iteration, num_iterations, run.lr_rebase)
             # -- 1. collect N_e x T transitions with the current policy (Algorithm 1, line 3)
             final_cobs, trunc_idx = [], []
             with torch.inference_mode():
@@ -684,9 +711,10 @@ def train(args, quiet=False):
             # -- 6. evaluation, logging, checkpoints
             var_y = returns.var()
             run.end_iteration(global_step, iteration, {
-                "charts/value_mean": values.mean().item(), "charts/weight_min": weights.min().item(),
-                "charts/weight_max": weights.max().item(),
+                "charts/value_mean": values.mean().item(),
                 "charts/cov_mean": kappa[:batch_size].mean().item() if kappa is not None else float("nan"),
+                **{f"weights/{k}": v for k, v in weight_spread(weights, kappa[:batch_size] if kappa is not None
+                                                                else None).items()},
                 "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
                 "losses/entropy": entropy.item(), "losses/approx_kl": approx_kl.item(),
                 "losses/clipfrac": torch.stack(clipfracs).mean().item(),
@@ -877,6 +905,17 @@ def mean_last_tenth(points, global_step):
     return float(np.mean(last)) if last else None
 
 
+def git_commit():
+    """{"commit", "clean"} of the checkout this file runs from (None outside git): a run's provenance."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    git = lambda *c: subprocess.run(["git", *c], cwd=here, capture_output=True, text=True, check=True, timeout=30).stdout
+    try:
+        return {"commit": git("rev-parse", "--short", "HEAD").strip(),
+                "clean": git("status", "--porcelain", "--untracked-files=no") == ""}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "clean": None}
+
+
 def cpu_name():
     try:
         with open("/proc/cpuinfo") as f:
@@ -915,8 +954,9 @@ class Runner:
                 print(f"nothing to do: the run is at step {self.ckpt['global_step']} and --total-timesteps is "
                       f"{args.total_timesteps}")
             self.summary = json.load(open(path)) if os.path.isfile(path) else {"global_step": self.ckpt["global_step"]}
-        self.stop, self.handlers = [], {}
-        self.history, self.eval_history, self.wall_before = [], [], 0.0
+        self.stop, self.handlers, self.lr_rebase = [], {}, None
+        self.provenance = {**git_commit(), "resumed": False}  # where the run started; a resume keeps it
+        self.history, self.eval_history, self.weight_history, self.wall_before = [], [], [], 0.0
 
     def start(self, env, eval_env, bf16, **state):
         """Load what the run starts from (--resume: everything; --init-from: the actor, and the critic where it
@@ -953,9 +993,14 @@ class Runner:
                                  f"({str(e).splitlines()[0][:200]})") from None
             state["scaler"].load_state_dict(ckpt["reward_scaler"])
             torch.set_rng_state(ckpt["torch_rng"])
+            self.lr_rebase = ckpt.get("lr_rebase")
+            self.provenance = {**ckpt.get("provenance", {"commit": None, "clean": None}), "resumed": True}
+            if a.anneal_lr and a.total_timesteps != ckpt["args"]["total_timesteps"]:  # a longer or shorter run
+                self.lr_rebase = (ckpt["iteration"], state["actor_opt"].param_groups[0]["lr"])
             self.global_step, self.iteration, self.wall_before = ckpt["global_step"], ckpt["iteration"], ckpt["wall_s"]
             self.history = [tuple(h) for h in ckpt["history"]]
             self.eval_history = [tuple(h) for h in ckpt["eval_history"]]
+            self.weight_history = [tuple(h) for h in ckpt.get("weight_history", [])]  # older checkpoints: none
             env.load_curriculum_state(ckpt.get("env_curriculum", {}))  # e.g. Go2Stairs' terrain levels
 
         os.makedirs(self.run_dir, exist_ok=True)
@@ -1050,6 +1095,7 @@ class Runner:
         mean_ret = float(np.mean(self.ep_returns)) if self.ep_returns else float("nan")
         if self.ep_returns:
             self.history.append((global_step, mean_ret, len(self.ep_returns)))
+        self.weight_history.append((global_step, *(scalars[f"weights/{k}"] for k in WEIGHT_STATS)))
         collect, learn = self.t_learn - self.t_collect, now - self.t_learn - t_eval
         scalars = {
             "charts/episodic_return": mean_ret, "charts/SPS": sps,
@@ -1084,7 +1130,9 @@ class Runner:
                                             ("actor", "critic", "obs_norm", "cobs_norm", "actor_opt", "critic_opt")},
             "reward_scaler": s["scaler"].state_dict(), "torch_rng": torch.get_rng_state(), "args": asdict(a),
             "global_step": self.global_step, "iteration": self.iteration, "history": self.history,
-            "eval_history": self.eval_history, "wall_s": self.wall_before + time.time() - self.start_time,
+            "eval_history": self.eval_history, "weight_history": self.weight_history, "lr_rebase": self.lr_rebase,
+            "provenance": self.provenance,
+            "wall_s": self.wall_before + time.time() - self.start_time,
             "env_curriculum": env.curriculum_state(),
         })
         meta = {"format": "flowcritic-policy/1", "env": a.env, "critic": a.critic, "obs_dim": env.obs_dim,
@@ -1107,7 +1155,12 @@ class Runner:
                    "global_step": global_step, "eval_return": mean_last_tenth(self.eval_history, global_step),
                    "episodic_return": None, "sps": int(global_step / wall), "wall_s": round(wall, 1),
                    "bf16": self.bf16 if a.critic == "flow" else None, "cpu": cpu_name(), "run_dir": self.run_dir,
-                   "eval_curve": self.eval_history}
+                   "eval_curve": self.eval_history, **self.provenance}
+        # The CoV weights' spread (weight_spread), per statistic: its mean over every iteration and over the last 10 %.
+        finite = lambda xs: float(np.mean(xs)) if xs and all(map(math.isfinite, xs)) else None
+        summary["weights"] = {k: {"mean": finite([h[i + 1] for h in self.weight_history]),
+                                  "last_tenth": finite([h[i + 1] for h in self.weight_history if h[0] >= 0.9 * global_step])}
+                              for i, k in enumerate(WEIGHT_STATS)}
         # Training episodes: the mean episodic return over the last 10 %, weighted by episode count.
         last = [(r, n) for s, r, n in self.history if s >= 0.9 * global_step]
         if last:

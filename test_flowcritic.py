@@ -214,6 +214,21 @@ def test_cov_and_weights_against_explicit_formula():
     assert abs(w.sum().item() - 32) < 1e-3
 
 
+def test_weight_spread_against_numpy():
+    kappa = torch.rand(2048) ** 4 * 3  # mostly small CoVs, a tail of large ones
+    w = fc.cov_weights(kappa, 0.1)
+    got = fc.weight_spread(w, kappa)
+    wn, kn = w.numpy().astype(np.float64), kappa.numpy().astype(np.float64)
+    ref = dict(zip(fc.WEIGHT_STATS, [*np.percentile(wn, [5, 50, 95]), wn.min(), wn.max(), np.mean(np.abs(wn - 1) > 0.05),
+                                     *np.percentile(kn, [50, 95])]))
+    assert got.keys() == ref.keys()
+    for k in ref:
+        assert abs(got[k] - ref[k]) < 1e-5 * max(1, abs(ref[k])), (k, got[k], ref[k])
+    none = fc.weight_spread(torch.ones(64), None)  # a baseline: w = 1, no CoV
+    assert [none[k] for k in ("p5", "p50", "p95", "min", "max", "off_5pct")] == [1, 1, 1, 1, 1, 0]
+    assert math.isnan(none["cov_p50"]) and math.isnan(none["cov_p95"])
+
+
 def _brute_gae(r, v, nv, term, done, gamma, lam):
     T, N = r.shape
     adv = np.zeros((T, N))
@@ -625,6 +640,34 @@ def _assert_policy_is_the_checkpoints_actor(path, ckpt, hidden):
     with torch.no_grad():
         torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
     return meta
+
+
+def test_every_critic_starts_from_the_same_actor_whatever_bf16_auto_measures(tmp_path):
+    # --bf16 auto times the return sampling on random data at start-up; its draws must not come from the run's
+    # generator, or a FlowCritic and a PPO run of one seed would start from different actors.
+    first = {}
+    for critic, bf16 in (("flow", "auto"), ("flow", "off"), ("mse", "auto"), ("qd", "off")):
+        # --critic-warmup 1: the actor does not move in the one iteration, so the checkpoint holds the initial one
+        fc.train(tiny_args(tmp_path / f"{critic}_{bf16}", critic=critic, bf16=bf16, total_timesteps=128,
+                           critic_warmup=1), quiet=True)
+        first[critic, bf16] = torch.load(tmp_path / f"{critic}_{bf16}" / "checkpoint.pt", weights_only=True)["actor"]
+    ref = first["mse", "auto"]
+    for key, actor in first.items():
+        assert all(torch.equal(actor[k], ref[k]) for k in ref), key
+
+
+def test_a_resume_that_changes_the_length_re_bases_the_annealed_learning_rate(tmp_path):
+    lr = lambda: torch.load(tmp_path / "checkpoint.pt", weights_only=True)["actor_opt"]["param_groups"][0]["lr"]
+    fc.train(tiny_args(tmp_path, anneal_lr=True, learning_rate=1e-3, total_timesteps=256), quiet=True)
+    assert abs(lr() - 1e-3 * (1 - 1 / 2)) < 1e-12  # iteration 2 of 2: CleanRL's line
+    # 2 iterations more: from 5e-4 at iteration 2 to 0 after iteration 4, not back up to 1e-3 * (1 - 2/4)
+    s = fc.train(fc.parse_args(["--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "512"]), quiet=True)
+    assert s["global_step"] == 512 and abs(lr() - 5e-4 * 1 / 3) < 1e-12, lr()
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert ckpt["lr_rebase"] == (2, 5e-4) and s["resumed"] is True and "commit" in s and "clean" in s
+    # the same length again: the re-based line goes on (the checkpoint keeps it), no jump either
+    fc.train(fc.parse_args(["--resume", str(tmp_path / "checkpoint.pt"), "--total-timesteps", "768"]), quiet=True)
+    assert abs(lr() - 5e-4 / 3 * 1 / 3) < 1e-12, lr()
 
 
 def test_resume_continues_and_export_matches_actor(tmp_path):
