@@ -1,7 +1,7 @@
 """The results grid: FlowCritic vs the baselines at the cpu preset, the ablations, Table I at 1M steps.
 
     python results/grid.py --jobs 2        # run what is missing (resumable), then rebuild the report
-    python results/grid.py --report        # only rebuild figures and the README table from the CSVs
+    python results/grid.py --report        # only rebuild figures, the README tables and aggregate.json from the CSVs
 
 A finished run is one row of results/runs.csv (its evaluations go to results/curves.csv) and is never
 run again; an interrupted run resumes from its checkpoint in runs/grid/. Each run is one
@@ -14,6 +14,12 @@ file, its line and the column. A report from no runs (runs.csv missing or empty)
 is a README table that would report fewer runs than it does now, unless --fewer-runs: a lost or
 truncated runs.csv must not quietly empty the README. A missing curves.csv is said in one line
 (curves.png is then left as it was).
+
+The statistics (see the comment above `RANDOM_RETURNS`): mean ± sample std (ddof 1) per cell; FlowCritic -
+each baseline by Welch's t-interval and test, Holm-corrected across all of the report's comparisons (a
+verdict other than "tie" only where the adjusted test rejects at 5 %); across tasks rliable's IQM of
+normalised scores and average probability of improvement over PPO with stratified bootstrap intervals,
+written to results/aggregate.json too; the share of runs in each mode of the bimodal tasks.
 """
 import argparse
 import csv
@@ -43,6 +49,7 @@ VARIANTS = {
     "no_vclip": ["--no-vclip"],
     "no_truncation": ["--trunc-m", "0"],
     "table1": ["--preset", "paper"],
+    "calibrated": ["--target", "mixture", "--flow-scale", "--ode-solver", "heun"],  # results/distribution.md
 }
 # HalfCheetah: where the first seeds showed the largest gap between FlowCritic and PPO
 ABLATION_TASK = "HalfCheetah"
@@ -238,66 +245,231 @@ def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
 
 
 # ----------------------------------------------------------------------------- report
+# The statistics (issue 39 §3). Per cell, FlowCritic - a baseline: the mean difference with its 95 % Welch
+# t-interval and Welch's two-sided p (scipy.stats.ttest_ind, equal_var=False), Holm-corrected across every
+# comparison the report shows; "wins" / "loses" only where the Holm-adjusted p is below 5 %, else "tie".
+# Welch, not an exact permutation test: at 3 vs 3 seeds a permutation test has 20 arrangements, so its
+# smallest two-sided p is 0.1, and at 5 vs 5 it is 2/252 = 0.008, above Holm's first threshold 0.05/19: it
+# could never reject here. Welch gives an interval on the difference and keeps its 95 % coverage at these
+# seed counts on normal data (the percentile bootstrap it replaces covered 81-87 %); it assumes normal
+# means, which a bimodal task strains (hence the mode shares below).
+# Across tasks, rliable's definitions (Agarwal et al. 2021, "Deep RL at the Edge of the Statistical
+# Precipice", NeurIPS): the IQM (25 % trimmed mean of every run's normalised score, all tasks pooled) and
+# the average probability of improvement (P(X > Y) per task, the Mann-Whitney U over n*m, averaged over
+# tasks), each with a stratified bootstrap 95 % percentile interval (runs resampled within each task). The
+# rliable package itself is not used: rliable 1.2.0 installs beside the pinned packages, but the arch 7.2.0
+# and pandas 3.1.2 that pip resolves for it fail at `import rliable` (arch calls pandas' deprecate_kwarg
+# with an old signature), and its bootstrap draws from numpy's global generator whatever random_state says.
+# Scores are normalised per task as (x - random) / (PPO mean - random): RANDOM_RETURNS, PPO at the cpu preset.
 
-def bootstrap_diff(a, b, n=10_000, seed=0):
-    """Mean(a) - mean(b) and its 95 % percentile bootstrap interval, resampling seeds within each group."""
-    rng = np.random.default_rng(seed)
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    d = rng.choice(a, (n, len(a))).mean(1) - rng.choice(b, (n, len(b))).mean(1)
-    return a.mean() - b.mean(), np.percentile(d, 2.5), np.percentile(d, 97.5)
+# mean return of uniform random actions, Gymnasium v5 defaults, 100 episodes (reset seeds 0-99, action
+# seed 0): `python results/grid.py --random-returns` measures them again (~15 s)
+RANDOM_RETURNS = {"HalfCheetah": -282.5, "Hopper": 16.7, "Walker2d": 1.8, "Ant": -48.0, "Humanoid": 112.6}
+# the bimodal tasks: task -> (threshold on eval_return, the mode above it, the mode below it). HalfCheetah:
+# the largest gap in the pooled cpu-preset returns (none between 1,960 and 2,778); Walker2d: the seeds that
+# never walk stay at ~600-750, every other run is above 2,900.
+MODES = {"HalfCheetah": (2500, "fast gait", "slow gait"), "Walker2d": (1500, "walks", "never walks")}
+ALPHA, REPS = 0.05, 10_000  # the tests' level; bootstrap resamples of the aggregates
+BASELINES = ("mse", "avc", "cve", "qd")
 
 
-def returns(rows):
-    """{(env, critic): [eval_return of each seed]} over the finished cpu-preset runs."""
+def labelled(rows):
+    """The labelled variants of flowcritic.py's method in rows: VARIANTS other than the preset, Table I and the ablations."""
+    return sorted({r["variant"] for r in rows} - {"cpu", "table1", *ABLATIONS})
+
+
+def groups(rows):
+    """{(env, critic, variant): [eval_return of each seed]} over the finished runs."""
     res = {}
     for r in rows:
-        if r["variant"] == "cpu" and r["eval_return"] not in ("", "None"):
-            res.setdefault((r["env"], r["critic"]), []).append(float(r["eval_return"]))
+        if r["eval_return"] not in ("", "None"):
+            res.setdefault((r["env"], r["critic"], r["variant"]), []).append(float(r["eval_return"]))
     return res
 
 
-def table(rows, tasks=TASKS, critics=("flow", "mse", "avc", "cve", "qd")):
-    """Table III layout: mean +- std of eval_return over seeds (n), best mean per task in bold, and
-    flow - mse with a 95 % bootstrap interval and the verdict it supports."""
-    res = returns(rows)
-    lines = ["| task | " + " | ".join(NAMES[c] for c in critics) + " | FlowCritic − PPO (95 % CI) |",
-             "|---" * (len(critics) + 2) + "|"]
+def arm_name(critic, variant):
+    return NAMES[critic] if variant in ("cpu", "table1") else f"{NAMES[critic]} {variant}"
+
+
+def welch(a, b):
+    """mean(a) - mean(b), its 95 % Welch t-interval (low, high) and Welch's two-sided p."""
+    from scipy import stats
+
+    r = stats.ttest_ind(a, b, equal_var=False)
+    ci = r.confidence_interval(1 - ALPHA)
+    p = float(r.pvalue) if math.isfinite(r.pvalue) else 1.0  # no spread on either side: no evidence either way
+    return float(np.mean(a) - np.mean(b)), float(ci.low), float(ci.high), p
+
+
+def holm(p):
+    """Holm's step-down adjusted p-values: the i-th smallest is max over k <= i of min(1, (m - k + 1) p_(k))."""
+    p = np.asarray(p, float)
+    order = np.argsort(p, kind="stable")
+    adj = np.minimum(1, np.maximum.accumulate((len(p) - np.arange(len(p))) * p[order]))
+    out = np.empty_like(p)
+    out[order] = adj
+    return out
+
+
+def comparisons(rows):
+    """Every comparison the report shows, {(table, env, x, y): dict(d, lo, hi, p, p_holm, verdict)}, x and y
+    (critic, variant) arms with >= 2 seeds each: FlowCritic - each baseline per task, each labelled variant -
+    PPO and - FlowCritic, and Table I's FlowCritic - PPO. Holm's correction runs across all of them."""
+    res, pairs = groups(rows), []
+    flow = ("flow", "cpu")
+    for t in TASKS:
+        pairs += [("versus", t, flow, (c, "cpu")) for c in BASELINES]
+        pairs += [("versus", t, ("flow", v), y) for v in labelled(rows) for y in (("mse", "cpu"), flow)]
+        pairs.append(("table1", t, ("flow", "table1"), ("mse", "table1")))
+    pairs = [k for k in pairs if all(len(res.get((k[1], *arm), ())) >= 2 for arm in k[2:])]
+    tests = [welch(res[(k[1], *k[2])], res[(k[1], *k[3])]) for k in pairs]
+    out = {}
+    for k, (d, lo, hi, p), ph in zip(pairs, tests, holm([t[3] for t in tests])):
+        verdict = "tie" if ph >= ALPHA else "wins" if d > 0 else "loses"
+        out[k] = dict(d=d, lo=lo, hi=hi, p=p, p_holm=float(ph), verdict=verdict)
+    return out
+
+
+def diff_cell(c):
+    """'d [low, high] p_Holm: verdict', or '–' where a side has fewer than 2 seeds."""
+    if c is None:
+        return "–"
+    return f"{c['d']:+.0f} [{c['lo']:+.0f}, {c['hi']:+.0f}] {c['p_holm']:.2f} {c['verdict']}"
+
+
+def iqm(x):
+    """rliable's IQM: the mean of the middle 50 % of the scores (scipy's trim_mean cuts int(n/4) at each end)."""
+    from scipy import stats
+
+    return stats.trim_mean(x, 0.25, axis=-1)
+
+
+def improvement(x, y):
+    """P(X > Y) on one task, the Mann-Whitney U over n*m (ties count half), over the last axis of x and y."""
+    gt = (x[..., :, None] > y[..., None, :]).mean((-1, -2))
+    return gt + 0.5 * (x[..., :, None] == y[..., None, :]).mean((-1, -2))
+
+
+def resample(x, rng, reps=REPS):
+    """reps stratified-bootstrap copies of one task's runs x: (reps, len(x)), drawn with replacement."""
+    x = np.asarray(x, float)
+    return x[rng.integers(0, len(x), (reps, len(x)))]
+
+
+def interval(point, boot):
+    """[point, low, high]: the point estimate and the bootstrap's 95 % percentile interval."""
+    return [round(float(v), 4) for v in (point, np.percentile(boot, 100 * ALPHA / 2), np.percentile(boot, 100 * (1 - ALPHA / 2)))]
+
+
+def aggregate(rows, reps=REPS, seed=0):
+    """Each cpu-preset critic and labelled variant against PPO over the tasks both have (PPO with >= 1 seed):
+    {name: dict(tasks, seeds, iqm, ppo_iqm, p_improvement)}, each statistic [point, low, high] (95 %)."""
+    res, out = groups(rows), {}
+    arms = [(c, "cpu") for c in ("flow", *BASELINES[1:])] + [("flow", v) for v in labelled(rows)]
+    for critic, variant in arms:
+        tasks = [t for t in TASKS if res.get((t, critic, variant)) and res.get((t, "mse", "cpu"))]
+        if not tasks:
+            continue
+        rng = np.random.default_rng(seed)
+        norm = lambda t, x: (np.asarray(x, float) - RANDOM_RETURNS[t]) / (np.mean(res[(t, "mse", "cpu")]) - RANDOM_RETURNS[t])
+        xs = [norm(t, res[(t, critic, variant)]) for t in tasks]
+        ys = [norm(t, res[(t, "mse", "cpu")]) for t in tasks]
+        bx, by = [resample(x, rng, reps) for x in xs], [resample(y, rng, reps) for y in ys]
+        out[arm_name(critic, variant)] = dict(
+            tasks=tasks, seeds=[len(x) for x in xs], ppo_seeds=[len(y) for y in ys],
+            iqm=interval(iqm(np.concatenate(xs)), iqm(np.concatenate(bx, 1))),
+            ppo_iqm=interval(iqm(np.concatenate(ys)), iqm(np.concatenate(by, 1))),
+            p_improvement=interval(np.mean([improvement(x, y) for x, y in zip(xs, ys)]),
+                                   np.mean([improvement(x, y) for x, y in zip(bx, by)], 0)))
+    return out
+
+
+def aggregate_json(rows, reps=REPS):
+    """What results/aggregate.json holds: the aggregates and what they were computed with."""
+    ppo = {t: float(np.mean(v)) for (t, c, var), v in groups(rows).items() if c == "mse" and var == "cpu"}
+    return dict(normalisation="(eval_return - random) / (PPO mean - random), per task; PPO: the cpu preset",
+                random_returns=RANDOM_RETURNS, ppo_mean={t: ppo[t] for t in TASKS if t in ppo},
+                interval="95 % stratified bootstrap (percentile), runs resampled within each task",
+                bootstrap_reps=reps, bootstrap_seed=0, vs_ppo=aggregate(rows, reps))
+
+
+def table(rows, tasks=TASKS, variant="cpu", critics=("flow", "mse", "avc", "cve", "qd"), tests=None):
+    """Table III layout: mean ± sample std (ddof 1) of eval_return over seeds (n), the best mean per task in
+    bold; the labelled variants' FlowCritic in further columns; with tests (Table I's), FlowCritic - PPO last."""
+    res = groups(rows)
+    arms = [(c, variant) for c in critics] + ([("flow", v) for v in labelled(rows)] if variant == "cpu" else [])
+    lines = ["| task | " + " | ".join(arm_name(*a) for a in arms) + " |" + (" FlowCritic − PPO |" if tests else ""),
+             "|---" * (len(arms) + 1 + bool(tests)) + "|"]
     for t in tasks:
-        means = {c: np.mean(res[(t, c)]) for c in critics if (t, c) in res}
+        means = {a: np.mean(res[(t, *a)]) for a in arms if (t, *a) in res}
         if not means:
             continue
-        best = max(means, key=means.get)
-        cells = []
-        for c in critics:
-            v = res.get((t, c))
+        best, cells = max(means, key=means.get), []
+        for a in arms:
+            v = res.get((t, *a))
             if not v:
                 cells.append("–")
                 continue
-            cell = f"{np.mean(v):.0f} ± {np.std(v):.0f} ({len(v)})" if len(v) > 1 else f"{v[0]:.0f} (1)"  # no std of 1
-            cells.append(f"**{cell}**" if c == best and len(means) > 1 else cell)
-        cells.append(diff_cell(res.get((t, "flow")), res.get((t, "mse"))))
+            cell = f"{np.mean(v):.0f} ± {np.std(v, ddof=1):.0f} ({len(v)})" if len(v) > 1 else f"{v[0]:.0f} (1)"
+            cells.append(f"**{cell}**" if a == best and len(means) > 1 else cell)
+        if tests:
+            cells.append(diff_cell(tests.get((variant, t, ("flow", variant), ("mse", variant)))))
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def diff_cell(a, b):
-    """'mean(a) - mean(b) [95 % CI]: verdict', or '–' with fewer than 2 seeds on either side."""
-    if len(a or ()) < 2 or len(b or ()) < 2:
-        return "–"
-    d, lo, hi = bootstrap_diff(a, b)
-    return f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}]: {'wins' if lo > 0 else 'loses' if hi < 0 else 'tie'}"
-
-
-def versus(rows, tasks=TASKS, baselines=("mse", "avc", "cve", "qd")):
-    """FlowCritic - each baseline per task, with the 95 % bootstrap interval and its verdict (the paper's
-    claim is that FlowCritic beats every one of them on every task)."""
-    res = returns(rows)
-    lines = ["| task | " + " | ".join(f"FlowCritic − {NAMES[c]}" for c in baselines) + " |",
-             "|---" * (len(baselines) + 1) + "|"]
+def versus(rows, tests, tasks=TASKS):
+    """Per task, FlowCritic - each baseline (and each labelled variant - PPO and - FlowCritic): the mean
+    difference, its 95 % Welch interval, the Holm-adjusted p and the verdict it supports."""
+    cols = [(("flow", "cpu"), (c, "cpu")) for c in BASELINES]
+    cols += [(("flow", v), y) for v in labelled(rows) for y in (("mse", "cpu"), ("flow", "cpu"))]
+    lines = ["| task | " + " | ".join(f"{arm_name(*x) if x != ('flow', 'cpu') else ''} − {arm_name(*y)}".lstrip()
+                                     for x, y in cols) + " |",
+             "|---" * (len(cols) + 1) + "|"]
+    res = groups(rows)
     for t in tasks:
-        if (t, "flow") in res:
-            lines.append(f"| {t} | " + " | ".join(diff_cell(res[(t, "flow")], res.get((t, c))) for c in baselines) + " |")
+        if (t, *cols[0][0]) in res:
+            lines.append(f"| {t} | " + " | ".join(diff_cell(tests.get(("versus", t, x, y))) for x, y in cols) + " |")
     return "\n".join(lines)
+
+
+def aggregate_table(agg):
+    lines = ["| X | tasks | IQM | P(X > PPO) |", "|---|---|---|---|"]
+    f = lambda s, nd=2: f"{s[0]:.{nd}f} [{s[1]:.{nd}f}, {s[2]:.{nd}f}]"
+    for name, a in agg.items():
+        lines.append(f"| {name} | {len(a['tasks'])} | {f(a['iqm'])} | {f(a['p_improvement'])} |")
+    return "\n".join(lines)
+
+
+def modes(rows):
+    """The share of runs in each mode of the bimodal tasks (MODES' thresholds), per cpu-preset critic."""
+    res = groups(rows)
+    arms = [(c, "cpu") for c in NAMES] + [("flow", v) for v in labelled(rows)]
+    arms = [a for a in arms if any((t, *a) in res for t in MODES)]
+    lines = ["| upper mode | " + " | ".join(arm_name(*a) for a in arms) + " |", "|---" * (len(arms) + 1) + "|"]
+    for t, (thr, up, down) in MODES.items():
+        cells = [f"{sum(x > thr for x in res[(t, *a)])}/{len(res[(t, *a)])}" if (t, *a) in res else "–" for a in arms]
+        lines.append(f"| {t} {up} (> {thr:,}) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def random_returns(tasks=TASKS, episodes=100):
+    """RANDOM_RETURNS measured: the mean return of uniform random actions on each Gymnasium v5 task."""
+    import gymnasium as gym
+
+    out = {}
+    for t in tasks:
+        env = gym.make(f"{t}-v5")
+        env.action_space.seed(0)
+        total = 0.0
+        for ep in range(episodes):
+            env.reset(seed=ep)
+            done = False
+            while not done:
+                _, r, term, trunc, _ = env.step(env.action_space.sample())
+                total, done = total + float(r), term or trunc
+        out[t] = round(total / episodes, 1)
+    return out
 
 
 def plot_curves(curves, path, tasks=TASKS):
@@ -322,7 +494,8 @@ def plot_curves(curves, path, tasks=TASKS):
             y = np.array([[v[s] for s in steps] for v in by_seed.values()])
             x = np.array(steps) / 1e6
             ax.plot(x, y.mean(0), label=f"{NAMES[c]} ({len(by_seed)})", lw=1.5 if c == "flow" else 1)
-            ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.2)
+            sd = y.std(0, ddof=1) if len(y) > 1 else np.zeros_like(x)  # sample std, as the tables
+            ax.fill_between(x, y.mean(0) - sd, y.mean(0) + sd, alpha=0.2)
         ax.set_title(t)
         ax.set_xlabel("env steps (M)")
         ax.grid(alpha=0.3)
@@ -349,7 +522,7 @@ def plot_ablations(rows, path, task=ABLATION_TASK):
     fig, ax = plt.subplots(figsize=(6.5, 3.2))
     for i, v in enumerate(vals):
         if v:
-            ax.bar(i, np.mean(v), yerr=np.std(v), capsize=4, color=["C0", "C1", "C2", "C3", "C7"][i])
+            ax.bar(i, np.mean(v), yerr=np.std(v, ddof=1) if len(v) > 1 else 0, capsize=4, color=["C0", "C1", "C2", "C3", "C7"][i])
             ax.scatter([i] * len(v), v, color="k", s=8, zorder=3)
         else:
             ax.text(i, 0, "not run yet", ha="center", va="bottom", fontsize=8, rotation=90)
@@ -382,12 +555,13 @@ def report(out, readme, fewer_runs=False):
     rows, curves = read_csv(runs_csv, RUN_COLUMNS), read_csv(curves_csv, CURVE_COLUMNS)
     if not rows:
         sys.exit(f"error: no runs in {runs_csv}: nothing to report (run the grid first)")
-    md = table(rows) + ("\n\nFlowCritic against each baseline, mean difference and 95 % bootstrap interval "
-                        "(resampling seeds):\n\n" + versus(rows))
-    t1 = [r for r in rows if r["variant"] == "table1"]
-    if t1:
-        md += "\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(t1 and [
-            dict(r, variant="cpu") for r in t1], tasks=TASKS[:2], critics=("flow", "mse"))
+    tests, agg = comparisons(rows), aggregate_json(rows)
+    md = (table(rows) + "\n\nFlowCritic − each baseline: difference [95 % Welch CI], Holm-adjusted p "
+          f"({len(tests)} tests), wins / loses if < 0.05:\n\n" + versus(rows, tests))
+    if any(r["variant"] == "table1" for r in rows):
+        md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
+    md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
+           "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
     text = None
     if readme:
         text = open(readme).read()
@@ -405,6 +579,9 @@ def report(out, readme, fewer_runs=False):
     if text is not None:
         with open(readme, "w") as f:
             f.write(text)
+    with open(os.path.join(out, "aggregate.json"), "w") as f:
+        json.dump(agg, f, indent=1)
+        f.write("\n")
     say(md)
 
 
@@ -426,9 +603,13 @@ def main():
     p.add_argument("--seeds", type=int, default=5, help="seeds of flow and mse (the baselines get min(3, this))")
     p.add_argument("--only", nargs="+", default=list(PARTS), choices=PARTS, help="parts of the grid to run")
     p.add_argument("--extra", default="", help="extra flowcritic.py flags for new runs (e.g. for a quick test)")
+    p.add_argument("--random-returns", action="store_true",
+                   help="only measure the random-policy returns that normalise the aggregates, and print them")
     p.add_argument("--fewer-runs", action="store_true",
                    help="rewrite the README table even if it then reports fewer runs than it does now")
     a = p.parse_args()
+    if a.random_returns:
+        return say(json.dumps(random_returns(a.tasks)))
     try:
         extra = shlex.split(a.extra)
     except ValueError as e:  # an unclosed quote
