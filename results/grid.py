@@ -40,7 +40,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant", "Humanoid")
 STEPS = 1_000_000  # env steps per run
 RUN_COLUMNS = ("env", "critic", "variant", "seed", "steps", "eval_return", "train_return", "wall_s", "sps",
-               "commit", "cpu", "bf16")
+               "commit", "cpu", "bf16", "clean", "resumed")  # commit, clean, resumed: the run's provenance
 CURVE_COLUMNS = ("env", "critic", "variant", "seed", "step", "eval_return")
 # variant -> extra flowcritic.py flags; "cpu" is the preset itself.
 VARIANTS = {
@@ -108,6 +108,7 @@ CHECKS = {
     "eval_return": lambda v: _number(v, low=None, optional=True),  # a run without evaluation: ''
     "train_return": lambda v: _number(v, low=None, optional=True),  # no episode finished: ''
     "wall_s": _number, "sps": _number, "bf16": _one_of(("", "True", "False")),
+    "clean": _one_of(("True", "False", "unknown")), "resumed": _one_of(("True", "False", "unknown")),
 }
 CURVE_CHECKS = {**CHECKS, "eval_return": lambda v: _number(v, low=None)}  # an evaluation point has its value
 
@@ -188,7 +189,10 @@ def record(job, run_dir, out):
     env, critic, variant, seed = job
     row = dict(env=env, critic=critic, variant=variant, seed=seed, steps=s["global_step"],
                eval_return=s["eval_return"], train_return=s["episodic_return"], wall_s=s["wall_s"], sps=s["sps"],
-               commit=commit(), cpu=s["cpu"], bf16=s["bf16"])
+               commit=s.get("commit") or commit(), cpu=s["cpu"], bf16=s["bf16"],
+               # where the run started (flowcritic.py records it; runs before that: the driver's commit, unknown)
+               clean="unknown" if s.get("clean") is None else s["clean"],
+               resumed="unknown" if s.get("resumed") is None else s["resumed"])
     append_csv(os.path.join(out, "curves.csv"), CURVE_COLUMNS,
                [dict(env=env, critic=critic, variant=variant, seed=seed, step=st, eval_return=r) for st, r in s["eval_curve"]])
     append_csv(os.path.join(out, "runs.csv"), RUN_COLUMNS, [row])  # last: a row means the run is complete
