@@ -282,6 +282,74 @@ def test_distributional_return_target_is_eq15_with_shared_prior_samples():
     torch.testing.assert_close(z1[0, :, 0], disc, rtol=1e-5, atol=1e-5)
 
 
+def _chain_targets(kind, bank, rewards_mu, rewards_sd, T, M, gamma, lam, g):
+    """One iteration of a tabular distributional critic on a 3-state cycle s -> s+1 mod 3 with rewards
+    N(mu_s, sd_s^2): `bank[s]` holds its return samples, bootstraps are draws from it, the new bank is the targets."""
+    states = (torch.arange(T + 1)[:, None] % 3).expand(T + 1, M)
+    F_s = torch.zeros(T + 1, M, 1)
+    for s in range(3):
+        at = states == s
+        F_s[at] = bank[s][torch.randint(bank[s].numel(), (int(at.sum()),), generator=g)][:, None]
+    r = rewards_mu[states[:-1]] + rewards_sd[states[:-1]] * torch.randn(T, M, generator=g)
+    no = torch.zeros(T, M, dtype=torch.bool)
+    if kind == "paper":  # Eq. 15, the prior sample of s_{t+1} shared by zeta_t and zeta_{t+1}, as FlowCritic.evaluate
+        z = fc.gae(r, F_s[:-1], F_s[1:], no, no, gamma, lam) + F_s[:-1]
+    else:
+        z = fc.mixture_target(r, F_s[1:], no, no, gamma, lam)
+    return [z[:, :, 0][states[:-1] == s] for s in range(3)]
+
+
+def test_mixture_target_has_the_return_distribution_as_its_fixed_point_where_eq15_is_too_narrow():
+    """A 3-state cycle with Gaussian rewards (known return distribution: Gaussian, var sum_k gamma^2k sd^2): the
+    mixture target's spread against brute-force Monte-Carlo returns, in one step from exact bootstraps and at the
+    fixed point of a tabular critic fed its own targets; Eq. 15's average is too narrow in both (issue 39)."""
+    g = torch.Generator().manual_seed(0)
+    gamma, lam, T, M = 0.9, 0.8, 12, 2000
+    mu, sd = torch.tensor([1.0, 0.0, -0.5]), torch.tensor([0.5, 1.0, 0.2])
+    # brute-force Monte-Carlo returns from each state (200 steps, gamma^200 ~ 1e-9)
+    k = torch.arange(200)
+    mc = [(gamma ** k * (mu[(s + k) % 3] + sd[(s + k) % 3] * torch.randn(20000, 200, generator=g))).sum(-1)
+          for s in range(3)]
+    true_sd = torch.tensor([(gamma ** (2 * k) * sd[(s + k) % 3] ** 2).sum().sqrt() for s in range(3)])
+    torch.testing.assert_close(torch.stack([m.std() for m in mc]), true_sd, rtol=0.03, atol=0)
+    # the horizon: P(n) = (1 - lam) lam^(n-1), the rollout's end taking the rest; rewards 1, bootstrap 0
+    one, no = torch.ones(T, 20000), torch.zeros(T, 20000, dtype=torch.bool)
+    n = torch.log1p(-(1 - gamma) * fc.mixture_target(one, torch.zeros(T, 20000, 1), no, no, gamma, lam)[0, :, 0]) \
+        / math.log(gamma)
+    hist = torch.bincount(n.round().long(), minlength=T + 1)[1:].float() / 20000
+    want = torch.tensor([(1 - lam) * lam ** (i - 1) for i in range(1, T)] + [lam ** (T - 1)])
+    torch.testing.assert_close(hist, want, atol=0.012, rtol=0)
+    # one step from exact bootstraps (the Monte-Carlo returns themselves)
+    ratio = {kind: torch.stack([z.std() for z in _chain_targets(kind, mc, mu, sd, T, M, gamma, lam, g)]) / true_sd
+             for kind in ("paper", "mixture")}
+    assert ((ratio["mixture"] - 1).abs() < 0.06).all(), ratio
+    assert (ratio["paper"] < 0.85).all(), ratio
+    # the fixed point: 25 iterations of a tabular critic whose bootstraps are its own previous targets
+    for kind, lo, hi in (("mixture", 0.92, 1.08), ("paper", 0.0, 0.8)):
+        bank = [torch.zeros(1) for _ in range(3)]
+        for _ in range(25):
+            bank = _chain_targets(kind, bank, mu, sd, T, M, gamma, lam, g)
+        r = torch.stack([b.std() for b in bank]) / true_sd
+        means = torch.stack([b.mean() for b in bank])
+        assert ((r > lo) & (r < hi)).all(), (kind, r)
+        torch.testing.assert_close(means, torch.stack([m.mean() for m in mc]), atol=0.1, rtol=0)
+
+
+def test_mixture_target_stops_at_terminations_and_bootstraps_truncations():
+    g = torch.Generator().manual_seed(3)
+    T, N, gamma = 5, 4, 0.9
+    r, nb = torch.randn(T, N, generator=g), torch.randn(T, N, 1, generator=g)
+    term = torch.zeros(T, N, dtype=torch.bool)
+    trunc = torch.zeros(T, N, dtype=torch.bool)
+    term[2, 0], trunc[1, 1] = True, True
+    z = fc.mixture_target(r, nb, term, term | trunc, gamma, 1.0)  # lam 1: the return to the episode's or rollout's end
+    assert abs(z[0, 0, 0] - (r[0, 0] + gamma * r[1, 0] + gamma**2 * r[2, 0])) < 1e-5  # terminated: no bootstrap
+    assert abs(z[0, 1, 0] - (r[0, 1] + gamma * r[1, 1] + gamma**2 * nb[1, 1, 0])) < 1e-5  # truncated: final state's
+    assert abs(z[0, 2, 0] - (sum(gamma**l * r[l, 2] for l in range(T)) + gamma**T * nb[-1, 2, 0])) < 1e-5
+    torch.testing.assert_close(fc.mixture_target(r, nb, term, term | trunc, gamma, 0.0),
+                               r[..., None] + gamma * (~term)[..., None] * nb)  # lam 0: one-step TD
+
+
 def test_split_bootstrap_uses_true_final_state_on_truncation():
     T, N = 3, 2
     x = torch.arange((T + 1) * N + 1, dtype=torch.float32) * 10  # last row: final state of a truncation
@@ -418,6 +486,79 @@ def test_flow_critic_evaluate_and_loss_wiring():
         torch.testing.assert_close(got, want.mean())
 
 
+class _GaussianVelocity(torch.nn.Module):
+    """The exact marginal velocity E[z - eps | o^t = o] of the linear path from N(0, 1) to N(mu, s^2), per state
+    obs = [mu, s]: the field a perfectly trained f_theta would be, with sample_returns' embed / velocity interface."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(1, 1))  # sample_returns reads the field's dtype from net[0]
+
+    def embed(self, obs):
+        return obs
+
+    def velocity(self, h, o, t):
+        mu, s, o = h[:, 0], h[:, 1], o[:, 0]
+        return mu + (t * s**2 - (1 - t)) / ((1 - t) ** 2 + t**2 * s**2) * (o - t * mu)
+
+
+def test_sampler_resolves_a_narrow_gaussian_only_standardised_or_with_many_steps():
+    """Issue 39's cause 2 with the exact velocity of a narrow Gaussian target N(2.5, 0.087^2): 5 Euler steps from
+    N(0, 1) give ~0.32 of its std, 100 give ~0.95; the standardised flow (--flow-scale: the field models
+    (z - loc) / scale, here N(0, 1)) with Heun's 5 steps gives ~1 and maps back to the target's mean and std."""
+    field, eps = _GaussianVelocity(), torch.randn(1, 20000, generator=torch.Generator().manual_seed(0))
+    narrow, unit = torch.tensor([[2.5, 0.087]]), torch.tensor([[0.0, 1.0]])
+    ratio = lambda z, s: (z.std() / s).item()
+    with torch.no_grad():
+        euler = {k: ratio(fc.sample_returns(field, narrow, eps, k), 0.087) for k in (5, 20, 100)}
+        heun_narrow = ratio(fc.sample_returns(field, narrow, eps, 5, solver="heun"), 0.087)
+        std_euler = ratio(fc.sample_returns(field, unit, eps, 5), 1.0)
+    assert 0.28 < euler[5] < 0.36 and 0.74 < euler[20] < 0.81 and 0.93 < euler[100] < 0.97, euler
+    assert 0.74 < std_euler < 0.80  # standardised alone: 5 Euler steps resolve a unit spread to ~0.77
+    assert not 0.8 < heun_narrow < 1.25, heun_narrow  # Heun alone does not either (stiff near t = 1: ~1.45)
+    args = dataclasses.replace(fc.Args(), critic_hidden=(8,), flow_scale=True, ode_solver="heun", bf16="off")
+    critic = fc.FlowCritic(2, args)
+    critic.field = _GaussianVelocity()
+    critic.loc.fill_(2.5), critic.scale.fill_(0.087)
+    with torch.no_grad():
+        z = critic.sample(unit, eps)  # the field's N(0, 1), mapped back
+    assert abs(ratio(z, 0.087) - 1) < 0.03 and abs(z.mean().item() - 2.5) < 0.01, (ratio(z, 0.087), z.mean())
+    # the Heun step against an explicit loop, on a real field
+    f, obs, eps = _field(), torch.randn(3, 3), torch.randn(3, 2)
+    with torch.no_grad():
+        ref = eps.clone()
+        for k in range(4):
+            t0, t1 = torch.full((3, 2), k / 4), torch.full((3, 2), (k + 1) / 4)
+            vel = lambda o, t: torch.stack([f(obs, o[:, i], t[:, i]) for i in range(2)], 1)
+            v0 = vel(ref, t0)
+            ref = ref + 0.25 * 0.5 * (v0 + vel(ref + 0.25 * v0, t1))
+        torch.testing.assert_close(fc.sample_returns(f, obs, eps, 4, solver="heun"), ref, rtol=1e-5, atol=1e-5)
+
+
+def test_standardised_flow_learns_in_its_units_and_keeps_the_trust_region_in_return_units():
+    args = dataclasses.replace(fc.Args(), critic_hidden=(16, 16), flow_scale=True, bf16="off")
+    critic, plain = fc.FlowCritic(3, args), fc.FlowCritic(3, dataclasses.replace(args, flow_scale=False))
+    plain.field.load_state_dict(critic.field.state_dict())
+    assert set(critic.state_dict()) == {*plain.state_dict(), "loc", "scale", "count"}  # saved in the checkpoint
+    assert set(plain.state_dict()) == {f"field.{k}" for k in plain.field.state_dict()}  # the default: as before
+    z_hat, values = 3 + 0.1 * torch.randn(64), 3 + 0.05 * torch.randn(64)
+    critic.update_scale(z_hat, values)  # the first call sets them, later ones average
+    torch.testing.assert_close((critic.loc, critic.scale), (z_hat.mean(), (z_hat - values).std()))
+    critic.update_scale(z_hat + 1, values + 1, rate=0.05)
+    torch.testing.assert_close(critic.loc, z_hat.mean() + 0.5)  # 1 / (count + 1) = 1/2 > rate
+    obs, target = torch.randn(64, 3), z_hat[:, None]
+    for c in (critic, plain):
+        c.begin_update()
+        with torch.no_grad():
+            c.field.net[-1].bias += 1.0
+    torch.manual_seed(1)
+    got = critic.loss(obs, target)
+    plain.args = dataclasses.replace(plain.args, vclip_delta=args.vclip_delta / critic.scale.item())
+    torch.manual_seed(1)
+    want = plain.loss(obs, (target - critic.loc) / critic.scale)
+    torch.testing.assert_close(got, want)
+
+
 def test_ensemble_min_mean_and_quantile_columns():
     args = dataclasses.replace(fc.Args(), critic_hidden=(8,))
     obs = torch.randn(6, 4)
@@ -447,6 +588,30 @@ def test_every_critic_runs_end_to_end(critic, tmp_path):
 
 
 # ---------------------------------------------------------------- train() wiring against brute force
+
+def test_calibrated_variant_stays_off_the_default_path_and_trains_saves_and_resumes(tmp_path, monkeypatch):
+    """--target mixture, --flow-scale and --ode-solver heun are labelled variants: a default run never reaches
+    their code (its checkpoints are bit-identical to those before they existed, checked at their introduction);
+    with them a run trains, keeps loc / scale in its checkpoint and continues them on --resume."""
+    def never(*a, **kw):
+        raise AssertionError("a variant's code on the default path")
+
+    sample_returns = fc.sample_returns
+    with monkeypatch.context() as m:
+        m.setattr(fc, "mixture_target", never)
+        m.setattr(fc.FlowCritic, "update_scale", never)
+        m.setattr(fc, "sample_returns", lambda *a, solver="euler", **kw: sample_returns(*a, **kw) if solver == "euler"
+                  else never())
+        fc.train(tiny_args(tmp_path / "paper"), quiet=True)
+    assert "loc" not in torch.load(tmp_path / "paper" / "checkpoint.pt", weights_only=True)["critic"]
+    run = tmp_path / "calibrated"
+    s = fc.train(tiny_args(run, target="mixture", flow_scale=True, ode_solver="heun", total_timesteps=256), quiet=True)
+    critic = torch.load(run / "checkpoint.pt", weights_only=True)["critic"]
+    assert s["global_step"] == 256 and critic["count"] == 2 and 0 < critic["scale"] < 100 and critic["scale"] != 1
+    fc.train(fc.parse_args(["--resume", str(run / "checkpoint.pt"), "--total-timesteps", "512"]), quiet=True)
+    resumed = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert resumed["critic"]["count"] == 4 and resumed["args"]["target"] == "mixture"
+
 
 class _OracleCritic(torch.nn.Module):
     """Known functions of the state stand in for the critic: V, two bootstrap columns, and kappa."""
@@ -2240,27 +2405,105 @@ def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_and_the_fift
                                                                                if k == "base"]
 
 
-def test_results_table_from_a_synthetic_csv():
+def _synthetic_rows():
     rows = [dict(env="Hopper", critic=c, variant="cpu", seed=s, eval_return=v)
             for c, vals in (("flow", [10, 11, 12]), ("mse", [1, 2, 3]), ("qd", [5, 5, 6])) for s, v in enumerate(vals)]
     rows += [dict(env="Ant", critic=c, variant="cpu", seed=s, eval_return=v)
              for c, vals in (("flow", [1, 5, 9]), ("mse", [2, 6, 8])) for s, v in enumerate(vals)]
     rows += [dict(env="Ant", critic="mse", variant="no_vclip", seed=9, eval_return=1e6)]  # not the cpu variant
     rows += [dict(env="Ant", critic="avc", variant="cpu", seed=1, eval_return=3.4)]  # one seed: no std
+    return rows
+
+
+def test_results_table_from_a_synthetic_csv():
+    rows = _synthetic_rows()
     md = grid.table(rows).splitlines()
     hopper, ant = next(l for l in md if l.startswith("| Hopper")), next(l for l in md if l.startswith("| Ant"))
-    assert "**11 ± 1 (3)**" in hopper and "| 2 ± 1 (3) |" in hopper and "wins" in hopper
-    assert "**5 ± 2 (3)**" in ant.split("|")[3] and "tie" in ant  # mse best on Ant, CI over 0
+    assert "**11 ± 1 (3)**" in hopper and "| 2 ± 1 (3) |" in hopper
+    assert "**5 ± 3 (3)**" in ant.split("|")[3] and "| 5 ± 4 (3) |" in ant  # sample std (ddof 1): 3.06 and 4
     assert ant.split("|")[4].strip() == "3 (1)"
-    d, lo, hi = grid.bootstrap_diff([10, 11, 12], [1, 2, 3])
-    assert d == 9 and 7 <= lo <= 9 <= hi <= 11
-    vs = grid.versus(rows).splitlines()  # FlowCritic - PPO, PPO_AVC, PPO_CVE, PPO_QD
+    tests = grid.comparisons(rows)
+    assert len(tests) == 3  # Hopper flow - mse and - qd, Ant flow - mse; one avc seed: no test
+    vs = grid.versus(rows, tests).splitlines()  # FlowCritic - PPO, PPO_AVC, PPO_CVE, PPO_QD
     hopper, ant = next(l for l in vs if l.startswith("| Hopper")), next(l for l in vs if l.startswith("| Ant"))
     cells = [c.strip() for c in hopper.split("|")[2:6]]
     assert cells[0].startswith("+9 [") and cells[0].endswith("wins") and cells[1:3] == ["–", "–"]
-    assert cells[3].startswith("+6 [") and cells[3].endswith("wins")  # flow 10-12 vs qd 5-6
-    assert "tie" in ant.split("|")[2] and ant.split("|")[3].strip() == "–"  # one avc seed: no interval
+    assert cells[3].startswith("+6 [") and cells[3].endswith("wins")  # flow 10-12 vs qd 5-6, after Holm
+    assert ant.split("|")[2].strip().endswith("tie") and ant.split("|")[3].strip() == "–"
     assert not any(l.startswith("| Humanoid") for l in vs)
+
+
+def test_grid_welch_and_holm_against_scipy_and_brute_force():
+    from scipy import stats
+
+    rng = np.random.default_rng(3)
+    for na, nb in ((5, 5), (5, 3), (3, 3), (10, 5)):
+        a, b = rng.normal(1, 2, na), rng.normal(0, 1, nb)
+        d, lo, hi, p = grid.welch(a, b)
+        va, vb = a.var(ddof=1) / na, b.var(ddof=1) / nb  # Welch-Satterthwaite by hand
+        df = (va + vb) ** 2 / (va ** 2 / (na - 1) + vb ** 2 / (nb - 1))
+        half = stats.t.ppf(0.975, df) * math.sqrt(va + vb)
+        assert d == pytest.approx(a.mean() - b.mean()) and (lo, hi) == pytest.approx((d - half, d + half))
+        assert p == pytest.approx(stats.ttest_ind(a, b, equal_var=False).pvalue)
+        assert p == pytest.approx(2 * stats.t.sf(abs(d) / math.sqrt(va + vb), df))
+    for m in (1, 2, 5, 19):
+        for _ in range(50):
+            p = rng.uniform(0, 0.2, m) ** rng.uniform(0.5, 3)
+            adj = grid.holm(p)
+            order = sorted(range(m), key=lambda i: p[i])
+            for alpha in (0.01, 0.05, 0.1):  # Holm's step-down: reject the k-th smallest while p <= alpha / (m - k)
+                reject = set()
+                for k, i in enumerate(order):
+                    if p[i] > alpha / (m - k):
+                        break
+                    reject.add(i)
+                assert {i for i in range(m) if adj[i] <= alpha} == reject
+            brute = [max(min(1, (m - k) * p[order[k]]) for k in range(r + 1)) for r in range(m)]
+            assert [adj[i] for i in order] == pytest.approx(brute)
+
+
+def test_grid_iqm_and_probability_of_improvement_against_direct_formulas():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=23)
+    s = np.sort(x)[23 // 4: 23 - 23 // 4]  # rliable's IQM: scipy's trim_mean, int(n / 4) cut at each end
+    assert grid.iqm(x) == pytest.approx(s.mean())
+    a, b = np.array([1.0, 2, 3, 3]), np.array([3.0, 0, 5])
+    direct = np.mean([1.0 if u > v else 0.5 if u == v else 0.0 for u in a for v in b])  # Mann-Whitney U / (n m)
+    assert grid.improvement(a, b) == pytest.approx(direct) and grid.improvement(a, a) == 0.5
+    # stratified: each task's runs are resampled within the task, normalised by PPO's mean and the random return
+    rows = [dict(env=t, critic=c, variant="cpu", seed=s, eval_return=v) for t, c, vals in (
+        ("Hopper", "mse", [116.7, 216.7]), ("Hopper", "flow", [316.7, 416.7, 366.7]),
+        ("Ant", "mse", [52.0, 52.0]), ("Ant", "flow", [152.0, 52.0])) for s, v in enumerate(vals)]
+    agg = grid.aggregate(rows, reps=2000)
+    assert list(agg) == ["FlowCritic"] and agg["FlowCritic"]["tasks"] == ["Hopper", "Ant"]
+    hop = (np.array([316.7, 416.7, 366.7]) - 16.7) / (166.7 - 16.7)  # 2, 2.67, 2.33; Ant: (x + 48) / 100 = 2, 1
+    assert agg["FlowCritic"]["iqm"][0] == pytest.approx(grid.iqm(np.r_[hop, 2.0, 1.0]), abs=1e-4)
+    assert agg["FlowCritic"]["p_improvement"][0] == pytest.approx((1 + 0.75) / 2)  # Hopper all above; Ant 3 of 4
+    for stat in ("iqm", "ppo_iqm", "p_improvement"):
+        point, lo, hi = agg["FlowCritic"][stat]
+        assert lo <= point <= hi
+    assert agg["FlowCritic"]["p_improvement"][2] == 1.0 and agg["FlowCritic"]["p_improvement"][1] >= 0.5
+
+
+def test_grid_report_writes_aggregate_json_and_the_readme_block(tmp_path):
+    rows = [dict(_GOOD_RUN, env=t, critic=c, seed=str(s), eval_return=str(v + 100 * s + (2000 if c == "flow" else 0)))
+            for t in ("Hopper", "Ant") for c in ("flow", "mse") for s in range(5) for v in [1000]]
+    with open(tmp_path / "runs.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, grid.RUN_COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    (tmp_path / "README.md").write_text(f"intro\n{grid.BEGIN}\n{grid.END}\nafter\n")
+    p = subprocess.run([sys.executable, str(ROOT / "results" / "grid.py"), "--report", "--out", str(tmp_path),
+                        "--readme", str(tmp_path / "README.md")], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    agg = json.loads((tmp_path / "aggregate.json").read_text())
+    assert agg["random_returns"] == grid.RANDOM_RETURNS and set(agg["ppo_mean"]) == {"Hopper", "Ant"}
+    flow = agg["vs_ppo"]["FlowCritic"]
+    assert flow["tasks"] == ["Hopper", "Ant"] and flow["seeds"] == [5, 5] and flow["p_improvement"][:2] == [1.0, 1.0]
+    assert flow["iqm"][1] > flow["ppo_iqm"][2]  # +2,000 on every seed: the intervals part
+    text = (tmp_path / "README.md").read_text()
+    assert text.startswith("intro\n") and text.endswith("after\n") and "(2 tests)" in text
+    assert text.count(" wins |") == 2 and "| FlowCritic | 2 |" in text  # a +2,000 gap survives Holm on both tasks
 
 
 def test_grid_report_into_another_folder_leaves_the_readme_alone(tmp_path):
@@ -2313,7 +2556,8 @@ def test_grid_report_never_rewrites_the_readme_with_fewer_runs_unasked(tmp_path)
 
 
 _GOOD_RUN = dict(env="Hopper", critic="flow", variant="cpu", seed="1", steps="256", eval_return="1.5",
-                 train_return="", wall_s="3.0", sps="90", commit="abc1234", cpu="x", bf16="")
+                 train_return="", wall_s="3.0", sps="90", commit="abc1234", cpu="x", bf16="", clean="True",
+                 resumed="False")
 BAD_CSV = [  # (file, its third line (the header, a good row, then this one), words the refusal names)
     ("runs.csv", ",".join(list(_GOOD_RUN.values())[:6]), ["column train_return: missing"]),  # a cut row
     ("runs.csv", ",".join({**_GOOD_RUN, "eval_return": "1.2.3"}.values()), ["column eval_return", "not a number"]),
@@ -2325,7 +2569,7 @@ BAD_CSV = [  # (file, its third line (the header, a good row, then this one), wo
     ("runs.csv", ",".join({**_GOOD_RUN, "critic": "ppo"}.values()), ["column critic"]),
     ("runs.csv", ",".join({**_GOOD_RUN, "variant": "fast"}.values()), ["column variant"]),
     ("runs.csv", ",".join({**_GOOD_RUN, "bf16": "yes"}.values()), ["column bf16"]),
-    ("runs.csv", ",".join(_GOOD_RUN.values()) + ",extra", ["13 values"]),
+    ("runs.csv", ",".join(_GOOD_RUN.values()) + ",extra", [f"{len(_GOOD_RUN) + 1} values"]),
     ("runs.csv", ",".join(_GOOD_RUN.values()), ["repeats the run of line 2"]),  # one run counted twice
     ("curves.csv", "Hopper,flow,cpu,1,1e3x,2.0", ["column step"]),
     ("curves.csv", "Hopper,flow,cpu,1,128,", ["column eval_return"]),  # an evaluation point without a value
