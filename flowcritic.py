@@ -96,7 +96,15 @@ class Args:
     cov_alpha: float = 0.1
     """alpha: CoV temperature of w = exp(-alpha * CoV) (Eq. 26); 0 disables the weighting"""
     ode_steps: int = 5
-    """Euler steps of the sampling ODE (Eq. 12)"""
+    """steps of the sampling ODE (Eq. 12), Euler's (Eq. 13) unless --ode-solver says otherwise"""
+    target: Literal["paper", "mixture"] = "paper"
+    """distributional return target: paper, Eq. 15 (an average over independent bootstrap samples, too narrow);
+    mixture, one n-step return, n drawn with probability (1-lambda) lambda^(n-1) (mixture_target; not in the paper)"""
+    flow_scale: bool = False
+    """standardised flow: the field models (z - loc) / scale, loc and scale running statistics of the targets and of
+    their spread about the value, saved with the critic; vclip's delta stays in return units (not in the paper)"""
+    ode_solver: Literal["euler", "heun"] = "euler"
+    """sampling ODE integrator: euler (Eq. 13); heun, 2 field evaluations per step (not in the paper)"""
     n_critics: int = 5
     """ensemble size for avc / cve"""
     n_quantiles: int = 51
@@ -270,10 +278,12 @@ class VelocityField(nn.Module):
 
 # ----------------------------------------------------------------------------- the paper's equations
 
-def sample_returns(field, obs, eps, ode_steps=5, chunk=256):
+def sample_returns(field, obs, eps, ode_steps=5, chunk=256, solver="euler"):
     """z = F_theta(s, eps): integrate do/dt = f(o, t, s) from o^0 = eps to t = 1 (Eq. 11-13).
 
-    Euler with fixed step 1/ode_steps (Eq. 13). obs [B, d], eps [B, n] -> z [B, n]; all n samples of
+    Euler with fixed step 1/ode_steps (Eq. 13), or Heun's method (solver="heun", not in the paper: the mean of
+    the slopes at both ends of each step, 2 evaluations; 5 steps resolve N(0, 1) -> N(mu, 1) to a std ratio
+    of 0.995, Euler 0.77, see results/distribution.md). obs [B, d], eps [B, n] -> z [B, n]; all n samples of
     all states go through the network together, `chunk` states at a time so that the activations
     stay in cache. The network runs in the field's dtype (a bf16 copy on --bf16); the ODE state o is
     accumulated in fp32.
@@ -287,7 +297,10 @@ def sample_returns(field, obs, eps, ode_steps=5, chunk=256):
         h = h[:, None, :].expand(B, n, h.shape[-1]).reshape(B * n, -1)
         o = eps[i : i + chunk].reshape(B * n, 1).float()
         for k in range(ode_steps):
-            o = o + dt * field.velocity(h, o.to(dtype), k * dt)[:, None].float()
+            v = field.velocity(h, o.to(dtype), k * dt)[:, None].float()
+            if solver == "heun":
+                v = 0.5 * (v + field.velocity(h, (o + dt * v).to(dtype), (k + 1) * dt)[:, None].float())
+            o = o + dt * v
         out.append(o.view(B, n))
     return torch.cat(out)
 
@@ -345,6 +358,29 @@ def gae(rewards, values, next_values, terminated, dones, gamma, lam):
         last = delta[t] + gamma * lam * not_done[t] * last
         adv[t] = last
     return adv
+
+
+def mixture_target(rewards, next_boots, terminated, dones, gamma, lam):
+    """Mixture distributional return target (not in the paper): one n-step return sum_{k<n} gamma^k r_{t+k}
+    + gamma^n Z(s_{t+n}) with ONE bootstrap sample, the horizon n drawn with probability (1 - lam) lam^(n-1);
+    an episode end or the rollout's end takes the remaining mass, as GAE truncates.
+
+    Eq. 15 averages the n-step targets over independent bootstrap samples, whose fixed point is ~0.42 of the
+    return's std at gamma 0.99, lam 0.95; a mixture of n-step targets has the return distribution itself as
+    its fixed point (Tang et al. 2022, arXiv 2207.07570, on path dependence in multi-step distributional RL).
+    Backwards as gae(): z_t = r_t + gamma (1 - term_t) [Z(s_{t+1}) if the horizon stops at t else z_{t+1}].
+    rewards, terminated, dones: [T, N]; next_boots: [T, N, k], k independent columns (next_values of gae()).
+    """
+    extra = (None,) * (next_boots.dim() - 2)
+    not_term = (1.0 - terminated.float())[(..., *extra)]
+    stop = (torch.rand(next_boots.shape, device=next_boots.device) >= lam) | dones[(..., *extra)]
+    stop[-1] = True
+    z = torch.zeros_like(next_boots)
+    nxt = next_boots[-1]
+    for t in reversed(range(next_boots.shape[0])):
+        nxt = rewards[(t, ..., *extra)] + gamma * not_term[t] * torch.where(stop[t], next_boots[t], nxt)
+        z[t] = nxt
+    return z
 
 
 def split_bootstrap(x, T, N, trunc_idx):
@@ -406,13 +442,33 @@ class FlowCritic(nn.Module):
         self.field = VelocityField(obs_dim, args.critic_hidden)
         self.args = args
         self.bf16 = args.bf16 == "on"  # train() resolves "auto" per machine (bf16_is_faster)
+        if args.flow_scale:  # --flow-scale: the field models (z - loc) / scale (not in the paper)
+            self.register_buffer("loc", torch.zeros(()))
+            self.register_buffer("scale", torch.ones(()))
+            self.register_buffer("count", torch.zeros(()))
+
+    def sample(self, obs, eps, field=None):
+        """Return samples z [B, n] for prior samples eps [B, n] (Eq. 11-13), in return units."""
+        a = self.args
+        z = sample_returns(self.field if field is None else field, obs, eps, a.ode_steps, solver=a.ode_solver)
+        return self.loc + self.scale * z if a.flow_scale else z
+
+    @torch.no_grad()
+    def update_scale(self, z_hat, values, rate=0.05):
+        """--flow-scale: loc, scale <- running mean of the targets z_hat and std of z_hat - V(s), the spread within
+        a state that the flow must resolve (5 Euler steps from N(0, 1) cannot resolve a std of 0.05); an
+        average over the iterations so far, then an exponential one (rate), so the field's units drift slowly."""
+        r = max(rate, 1.0 / float(self.count + 1))
+        self.loc.lerp_(z_hat.mean(), r)
+        self.scale.lerp_((z_hat - values).std().clamp_min(1e-4), r)
+        self.count += 1
 
     @torch.inference_mode()
     def evaluate(self, obs):
         a = self.args
         eps = torch.randn(obs.shape[0], a.n_samples, device=obs.device)
         field = copy.deepcopy(self.field).to(torch.bfloat16) if self.bf16 else self.field
-        z = sample_returns(field, obs, eps, a.ode_steps)
+        z = self.sample(obs, eps, field)
         # The single sample F(s_t, eps_t) of the target (Eq. 14-15) is sample 0 of the n, so zeta_t
         # and zeta_{t+1} share the prior sample of s_{t+1} and the target telescopes as in GAE.
         return truncated_mean(z, a.trunc_m), z[:, :1], coefficient_of_variation(z)
@@ -424,15 +480,17 @@ class FlowCritic(nn.Module):
 
     def loss(self, obs, target):
         # Standard CFM pairing: a fresh prior sample and flow time per state and minibatch (Eq. 10).
-        z_hat = target[:, 0]
+        z_hat, delta = target[:, 0], self.args.vclip_delta
+        if self.args.flow_scale:  # the field's units; the trust region stays delta in return units
+            z_hat, delta = (z_hat - self.loc) / self.scale, delta / self.scale
         eps, t = torch.randn_like(z_hat), torch.rand_like(z_hat)
         o, u = flow_path(eps, z_hat, t)
         v_new = self.field(obs, o, t)
         with torch.no_grad():
             v_old = self.old(obs, o, t)
             # how often the trust region of Eq. 19 binds: logged as losses/vclip_frac
-            self.vclip_frac = ((v_new - v_old).abs() > self.args.vclip_delta).float().mean()
-        return flow_matching_loss(v_new, v_old, u, self.args.vclip_delta if self.args.vclip else None)
+            self.vclip_frac = ((v_new - v_old).abs() > delta).float().mean()
+        return flow_matching_loss(v_new, v_old, u, delta if self.args.vclip else None)
 
 
 class EnsembleCritic(nn.Module):
@@ -656,7 +714,11 @@ def train(args, quiet=False):
 
             # -- 3. advantages on V_trunc (Eq. 23-24) and the distributional return target z_hat (Eq. 15)
             advantages = gae(rew_buf, values, next_values, term_buf, done_buf, args.gamma, args.gae_lambda)
-            targets = gae(rew_buf, boots, next_boots, term_buf, done_buf, args.gamma, args.gae_lambda) + boots
+            targets = (gae(rew_buf, boots, next_boots, term_buf, done_buf, args.gamma, args.gae_lambda) + boots
+                       if args.target == "paper" else  # --target mixture, --flow-scale: not in the paper
+                       mixture_target(rew_buf, next_boots, term_buf, done_buf, args.gamma, args.gae_lambda))
+            if args.flow_scale:
+                critic.update_scale(targets[..., 0], values)
             returns = advantages + values
             # -- 4. CoV weights over the whole batch (Eq. 25-26); baselines and alpha = 0 use w = 1
             if kappa is not None and args.cov_alpha > 0:

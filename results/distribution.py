@@ -1,15 +1,25 @@
 """Does the flow critic learn the return distribution? Its samples against Monte-Carlo returns.
 
     python results/distribution.py --ckpt runs/grid/cpu/Hopper_flow_s1/checkpoint.pt
+    python results/distribution.py --ckpt runs/var_Hopper/checkpoint.pt --tag calibrated   # a labelled variant
 
 From a few hundred states visited by the trained policy, each restored with set_state in many
 envs at once, the same (stochastic) policy is rolled out to get Monte-Carlo discounted returns, in
 the critic's units (rewards divided by the run's reward scale), over `--horizon` steps with the
 critic's value bootstrapping the rest (gamma^horizon of it) and no time limit. They are compared with
 `--samples` samples of the velocity field per state: std ratio, W1, calibration of the quantiles
-(PIT), and the CoV that the weights of Eq. 26 see (n = 10, as in training). Existing outputs are kept
+(PIT), and the CoV that the weights of Eq. 26 see (n = 10, as in training). The critic samples as it did in
+training (its --ode-steps, --ode-solver and, with --flow-scale, its location and scale). Existing outputs are kept
 unless --overwrite. A checkpoint whose task no longer builds (its xml gone) or whose saved args do not
 fit its weights is refused in one line, before any rollout.
+
+    python results/distribution.py --sampler-check   # which sampler resolves a narrow distribution, per evaluation
+
+--sampler-check (no checkpoint) trains the cpu preset's velocity field ([256]x2) on known state-dependent Gaussian
+returns as narrow as the trained runs' (std 0.05 within a state, 0.5 across states) and measures the output / target
+std of each sampler against its cost: Euler at 5-100 steps on the plain flow, and Euler / Heun on the standardised
+flow (--flow-scale); the exact-velocity column is the same integration with the true marginal velocity. Writes
+distribution_sampler.json.
 """
 import argparse
 import json
@@ -21,14 +31,70 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+import time  # noqa: E402
+
 import envs  # noqa: E402
 from grid import OneLineParser  # noqa: E402  (one-line errors)
 import flowcritic as fc  # noqa: E402
 
 
+def exact_ratio(s, steps, solver, n=100_000):
+    """Output / target std of the sampler with the exact marginal velocity from N(0, 1) to N(0, s^2)."""
+    x, dt = torch.randn(n, generator=torch.Generator().manual_seed(0)).double(), 1.0 / steps
+    vel = lambda x, t: (t * s * s - (1 - t)) / ((1 - t) ** 2 + t * t * s * s) * x
+    for k in range(steps):
+        v = vel(x, k * dt)
+        if solver == "heun":
+            v = 0.5 * (v + vel(x + dt * v, (k + 1) * dt))
+        x = x + dt * v
+    return float(x.std() / s)
+
+
+def sampler_check(out, grad_steps=3000, within=0.05, across=0.5, obs_dim=8):
+    """--sampler-check: see the docstring. The standardised field learns (z - loc) / scale with loc, scale the
+    targets' mean and their std about the state's mean, as --flow-scale does in training."""
+    torch.manual_seed(0)
+    w = torch.randn(obs_dim) / obs_dim**0.5
+    mean_of = lambda obs: 2.5 + across * obs @ w  # the state's mean return; its std is `within`
+    loc, scale = 2.5, within
+    results = {"within_state_std": within, "across_state_std": across, "grad_steps": grad_steps, "samplers": []}
+    for standardised in (False, True):
+        field = fc.VelocityField(obs_dim, (256, 256))
+        opt = torch.optim.Adam(field.parameters(), lr=3e-4, eps=1e-5)
+        for _ in range(grad_steps):
+            obs = torch.randn(256, obs_dim)
+            z = mean_of(obs) + within * torch.randn(256)
+            z = (z - loc) / scale if standardised else z
+            eps, t = torch.randn(256), torch.rand(256)
+            o, u = fc.flow_path(eps, z, t)
+            loss = fc.flow_matching_loss(field(obs, o, t), None, u, None)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        obs = torch.randn(200, obs_dim)
+        for solver, steps in ([("euler", 5), ("euler", 20), ("euler", 50), ("euler", 100), ("heun", 5)] if not
+                              standardised else [("euler", 5), ("euler", 10), ("heun", 3), ("heun", 5)]):
+            with torch.inference_mode():
+                t0 = time.perf_counter()
+                z = fc.sample_returns(field, obs, torch.randn(200, 1000), steps, solver=solver).double()
+                wall = time.perf_counter() - t0
+            z = loc + scale * z if standardised else z
+            s_field = 1.0 if standardised else within
+            row = {"flow": "standardised" if standardised else "plain", "solver": solver, "steps": steps,
+                   "field_evaluations": steps * (2 if solver == "heun" else 1), "sample_s": round(wall, 3),
+                   "std_ratio_median": float((z.std(1) / within).median()),
+                   "mean_error_median": float((z.mean(1) - mean_of(obs)).abs().median()),
+                   "exact_velocity_std_ratio": exact_ratio(s_field, steps, solver)}
+            results["samplers"].append(row)
+            print(json.dumps(row), flush=True)
+    with open(os.path.join(out, "distribution_sampler.json"), "w") as f:
+        json.dump(results, f, indent=1)
+
+
 def main():
     p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--ckpt", required=True, help="checkpoint.pt of a flow run on a built-in MuJoCo task")
+    p.add_argument("--ckpt", help="checkpoint.pt of a flow run on a built-in MuJoCo task")
+    p.add_argument("--sampler-check", action="store_true", help="measure the samplers on known narrow returns (no --ckpt)")
     p.add_argument("--states", type=int, default=200, help="states to test")
     p.add_argument("--rollouts", type=int, default=32, help="Monte-Carlo rollouts per state")
     p.add_argument("--horizon", type=int, default=500, help="rollout steps (gamma^horizon of the return is bootstrapped)")
@@ -36,8 +102,14 @@ def main():
     p.add_argument("--out", default=os.path.join(ROOT, "results"),
                    help="folder for distribution_{env}.png / .json (default: the repository's results/)")
     p.add_argument("--overwrite", action="store_true", help="replace existing distribution_{env}.png / .json")
+    p.add_argument("--tag", default="", help="name the outputs distribution_{env}_{tag}.png / .json (e.g. a variant)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
+    if a.sampler_check:
+        torch.set_num_threads(1)
+        return sampler_check(a.out)
+    if a.ckpt is None:
+        sys.exit("error: --ckpt is required (or --sampler-check)")
     if min(a.states, a.rollouts, a.horizon, a.samples) < 2:
         sys.exit("error: --states, --rollouts, --horizon and --samples must be >= 2")
     if not 0 <= a.seed < 2**31:
@@ -52,7 +124,10 @@ def main():
                       if k in fc.Args.__dataclass_fields__})
     if args.critic != "flow" or args.env not in envs.TASKS or args.env.startswith("Go2"):
         sys.exit(f"error: {a.ckpt} is a {args.critic} run on {args.env}; this needs a flow run on a Gymnasium MuJoCo task")
-    outputs = [os.path.join(a.out, f"distribution_{args.env}.{ext}") for ext in ("png", "json")]
+    if a.tag and not a.tag.replace("_", "").replace("-", "").isalnum():
+        sys.exit(f"error: --tag is a name of letters, digits, - and _, got {a.tag!r}")
+    name = f"distribution_{args.env}" + (f"_{a.tag}" if a.tag else "")
+    outputs = [os.path.join(a.out, f"{name}.{ext}") for ext in ("png", "json")]
     if not a.overwrite and any(os.path.exists(f) for f in outputs):
         sys.exit(f"error: {' / '.join(f for f in outputs if os.path.exists(f))} exists; pass --overwrite to replace it, "
                  "or choose another --out")
@@ -102,16 +177,16 @@ def main():
             obs, r, term, trunc, _ = mc.step(torch.clamp(actor.dist(nrm(obs)).sample(), lo, hi))
             ret += torch.where(alive, args.gamma**k * r.double() / scale, 0.0)
             alive &= ~(term | trunc)
-        z_end = fc.sample_returns(critic.field, cnrm(mc.critic_obs()), torch.randn(len(ret), args.n_samples))
+        z_end = critic.sample(cnrm(mc.critic_obs()), torch.randn(len(ret), args.n_samples))
         ret += torch.where(alive, args.gamma**a.horizon * fc.truncated_mean(z_end, args.trunc_m).double(), 0.0)
     mc.close()
     mc_ret = ret.view(a.states, a.rollouts).numpy()
 
     with torch.inference_mode():
-        z = fc.sample_returns(critic.field, cnrm(cobs), torch.randn(a.states, a.samples)).double().numpy()
-        z10 = fc.sample_returns(critic.field, cnrm(cobs), torch.randn(a.states, args.n_samples)).numpy()
+        z = critic.sample(cnrm(cobs), torch.randn(a.states, a.samples)).double().numpy()
+        z10 = critic.sample(cnrm(cobs), torch.randn(a.states, args.n_samples)).numpy()
         # the value estimate the update sees, V_trunc of n samples (Eq. 22), drawn 20 times per state
-        v_draws = torch.stack([fc.truncated_mean(fc.sample_returns(critic.field, cnrm(cobs), torch.randn(
+        v_draws = torch.stack([fc.truncated_mean(critic.sample(cnrm(cobs), torch.randn(
             a.states, args.n_samples)), args.trunc_m) for _ in range(20)], 1).double().numpy()
 
     qs = np.linspace(0.01, 0.99, 99)
@@ -123,7 +198,8 @@ def main():
     cov_mc = mc_std / np.abs(mc_ret.mean(1))
     cov_z10 = z10.std(1) / np.abs(z10.mean(1))
     res = {
-        "ckpt": a.ckpt, "env": args.env, "global_step": ckpt["global_step"], "states": a.states,
+        "ckpt": a.ckpt, "env": args.env, "tag": a.tag,
+        "variant": {k: getattr(args, k) for k in ("target", "flow_scale", "ode_solver", "ode_steps")}, "global_step": ckpt["global_step"], "states": a.states,
         "rollouts": a.rollouts, "horizon": a.horizon, "samples": a.samples,
         "mc_return_mean": float(mc_ret.mean()), "critic_mean": float(z.mean()),
         "mean_error_median": float(np.median(np.abs(z.mean(1) - mc_ret.mean(1)))),
@@ -162,7 +238,7 @@ def main():
         ax[2].hist(z[i], bins=40, density=True, histtype="step", color=f"C{j}")
     ax[2].set_xlabel("return (critic units)")
     ax[2].set_title("3 states: Monte-Carlo (filled) vs critic (line)")
-    fig.suptitle(f"{args.env}, FlowCritic at {ckpt['global_step']:,} steps: {a.states} states, "
+    fig.suptitle(f"{args.env}, FlowCritic{' (' + a.tag + ')' if a.tag else ''} at {ckpt['global_step']:,} steps: {a.states} states, "
                  f"{a.rollouts} rollouts each, {a.samples} critic samples", fontsize=10)
     fig.tight_layout()
     fig.savefig(outputs[0], dpi=110)
