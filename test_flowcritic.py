@@ -2394,13 +2394,16 @@ def test_grid_output_into_a_closed_pipe_leaves_the_driver_supervising(monkeypatc
 def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_and_the_fifth_last():
     jobs = grid.grid(grid.TASKS, range(1, 6), range(1, 4))
     assert len(jobs) == len(set(jobs))
-    kinds = [("main" if c in ("flow", "mse") and v == "cpu" else "base" if c in ("avc", "cve", "qd") else "other")
-             for _, c, v, _ in jobs]
-    assert [k for k in kinds if k != "other"] == ["main"] * 50 + ["base"] * 45
+    kinds = [("main" if c in ("flow", "mse") and v == "cpu" else "base" if c in ("avc", "cve", "qd") else
+              "variant" if v in grid.SWEEP + grid.VARIANT_GRID else "other") for _, c, v, _ in jobs]
+    assert [k for k in kinds if k in ("main", "base")] == ["main"] * 50 + ["base"] * 45
     base = [t for (t, c, _, _), k in zip(jobs, kinds) if k == "base"]
     assert set(base[:36]) == set(grid.TASKS[:4]) and set(base[36:]) == {grid.TASKS[4]}
     after_main = max(i for i, k in enumerate(kinds) if k == "main") + 1
-    assert kinds[after_main + 36:] == ["other"] * (len(jobs) - after_main - 45) + ["base"] * 9  # ablations, Table I
+    n_var = 3 * len(grid.SWEEP) + 25 * len(grid.VARIANT_GRID) - 3  # the sweep's calibrated seeds run once
+    assert kinds[after_main + 36:] == ["other"] * (len(jobs) - after_main - 45 - n_var) + ["base"] * 9 + ["variant"] * n_var
+    sweep = grid.grid(grid.TASKS, range(1, 6), range(1, 4), ("sweep", "variants"))
+    assert sweep[:9] == [(grid.ABLATION_TASK, "flow", v, s) for s in (1, 2, 3) for v in grid.SWEEP]  # the sweep first
     assert grid.grid(grid.TASKS, range(1, 6), range(1, 4), ("baselines",)) == [j for j, k in zip(jobs, kinds)
                                                                                if k == "base"]
 

@@ -50,14 +50,19 @@ VARIANTS = {
     "no_truncation": ["--trunc-m", "0"],
     "table1": ["--preset", "paper"],
     "calibrated": ["--target", "mixture", "--flow-scale", "--ode-solver", "heun"],  # results/distribution.md
+    # the weighting sweep (results/distribution.md): calibrated, with alpha raised to where the weights can act
+    "calibrated_alpha10": ["--target", "mixture", "--flow-scale", "--ode-solver", "heun", "--cov-alpha", "10"],
+    "calibrated_alpha30": ["--target", "mixture", "--flow-scale", "--ode-solver", "heun", "--cov-alpha", "30"],
 }
+SWEEP = ("calibrated", "calibrated_alpha10", "calibrated_alpha30")  # on ABLATION_TASK, seeds 1-3
+VARIANT_GRID = ("calibrated",)  # the labelled variants' rows: every task, the main seeds
 # HalfCheetah: where the first seeds showed the largest gap between FlowCritic and PPO
 ABLATION_TASK = "HalfCheetah"
 ABLATIONS = ("no_vclip", "no_truncation", "no_cov_weight")
 NAMES = {"flow": "FlowCritic", "mse": "PPO", "avc": "PPO_AVC", "cve": "PPO_CVE", "qd": "PPO_QD"}
 
 
-PARTS = ("main", "baselines", "ablations", "table1")
+PARTS = ("main", "baselines", "ablations", "table1", "sweep", "variants")
 
 
 def grid(tasks, seeds_main, seeds_base, parts=PARTS):
@@ -65,7 +70,8 @@ def grid(tasks, seeds_main, seeds_base, parts=PARTS):
     except that the first seed of the ablations runs right after flow and mse on the ablation task
     (it is what says why FlowCritic loses there), and that the baselines reach 3 seeds on four tasks
     first (the issue's bar), then the ablations and the Table I contrast, then the baselines on the fifth
-    task (Humanoid, the slowest: 9 runs that would hold back the rest for ~4 hours)."""
+    task (Humanoid, the slowest: 9 runs that would hold back the rest for ~4 hours), then the weighting
+    sweep and the labelled variants' rows."""
     abl = lambda seeds: [(ABLATION_TASK, "flow", v, s) for s in seeds for v in ABLATIONS if ABLATION_TASK in tasks]
     main = lambda seeds: [(t, c, "cpu", s) for s in seeds for t in tasks for c in ("flow", "mse")]
     first = [j for j in main(seeds_main[:1]) if j[0] == ABLATION_TASK]
@@ -77,8 +83,11 @@ def grid(tasks, seeds_main, seeds_base, parts=PARTS):
         ("ablations", abl(seeds_base[1:]) if "main" in parts else abl(seeds_base)),
         ("table1", [(t, c, "table1", s) for s in seeds_base for t in tasks[:2] for c in ("flow", "mse")]),
         ("baselines", base(tasks[4:])),
+        ("sweep", [(ABLATION_TASK, "flow", v, s) for s in seeds_base for v in SWEEP if ABLATION_TASK in tasks]),
+        ("variants", [(t, "flow", v, s) for v in VARIANT_GRID for s in seeds_main for t in tasks]),
     ]
-    return [j for p, part in order if p in parts for j in part]
+    jobs = [j for p, part in order if p in parts for j in part]
+    return list(dict.fromkeys(jobs))  # a job in two parts (the sweep's calibrated seeds) runs once
 
 
 def _number(v, integer=False, low=0, optional=False):
