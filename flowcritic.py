@@ -12,8 +12,9 @@ evaluation, logging) is the Runner in the marked section at the bottom, the comm
     python flowcritic.py --env Hopper --critic mse     # PPO baseline (also avc, cve, qd)
     python flowcritic.py --resume runs/RUN/checkpoint.pt   # continue a stopped run in its folder
 
-Not included: the paper's Isaac Gym tasks (the MuJoCo tasks live in envs.py) and multi-GPU training; the
-benchmark is results/bench.py.
+    torchrun --nproc_per_node 2 flowcritic.py --env HalfCheetah   # data-parallel: 2 processes (DataParallel)
+
+Not included: the paper's Isaac Gym tasks (the MuJoCo tasks live in envs.py); the benchmark is results/bench.py.
 """
 import copy
 import difflib
@@ -28,6 +29,7 @@ import sys
 import tempfile
 import threading
 import time
+import types
 import warnings
 from dataclasses import asdict, dataclass, replace
 from typing import Literal, Optional
@@ -319,10 +321,14 @@ def coefficient_of_variation(z):
     return z.std(dim=-1, unbiased=False) / (z.mean(-1).abs() + 1e-8)
 
 
-def cov_weights(kappa, alpha):
-    """w = exp(-alpha kappa), normalised over the whole batch to sum to N_e * T (Eq. 26)."""
+def cov_weights(kappa, alpha, dp=None):
+    """w = exp(-alpha kappa), normalised over the whole batch to sum to N_e * T (Eq. 26); under torchrun the
+    batch is every rank's (dp merges the count and the sum)."""
     w = torch.exp(-alpha * kappa)
-    return w * (w.numel() / w.sum())
+    if dp is None or dp.world == 1:
+        return w * (w.numel() / w.sum())
+    n, total = dp.sum(torch.stack([torch.tensor(float(w.numel()), dtype=torch.float64, device=w.device), w.sum().double()]))
+    return w * (n / total).float()
 
 
 WEIGHT_STATS = ("p5", "p50", "p95", "min", "max", "off_5pct", "cov_p50", "cov_p95")
@@ -577,21 +583,23 @@ class RewardScaler:
     the scale is shared by all states and there is no mean shift, which keeps the CoV meaningful.
     """
 
-    def __init__(self, num_envs, gamma, device):
+    def __init__(self, num_envs, gamma, device, gather=lambda x: x):
         self.ret = torch.zeros(num_envs, dtype=torch.float64, device=device)
         self.stats = Normalizer(1).to(device)
-        self.gamma = gamma
+        self.gamma, self.gather = gamma, gather  # gather: torchrun's ranks share one scale (DataParallel.cat)
 
     def state_dict(self):
         return {"ret": self.ret, **self.stats.state_dict()}
 
     def load_state_dict(self, state):
-        self.ret.copy_(state.pop("ret"))
+        ret = state.pop("ret")
+        if ret.shape == self.ret.shape:  # else resumed with another number of ranks: the envs restart anyway
+            self.ret.copy_(ret)
         self.stats.load_state_dict(state)
 
     def __call__(self, reward, dones):
         self.ret = self.ret * self.gamma + reward
-        self.stats.update(self.ret[:, None].float())
+        self.stats.update(self.gather(self.ret[:, None].float()))
         self.ret[dones] = 0.0
         return reward / torch.sqrt(self.stats.var[0] + 1e-8)
 
@@ -606,6 +614,73 @@ def annealed_lr(lr, iteration, num_iterations, rebase=None):
         return lr * (1 - (iteration - 1) / num_iterations)
     i0, r0 = rebase
     return r0 * (num_iterations + 1 - iteration) / (num_iterations + 1 - i0)
+
+
+class DataParallel:
+    """torchrun's data parallelism (rsl_rl's multi-GPU runner, CleanRL's ppo_atari_multigpu.py): R processes, each
+    stepping num_envs / R envs (rank r from env seed seed + r num_envs / R), and one update with the batch and the
+    gradient steps of one process with num_envs: each minibatch is the union of the ranks' minibatch_size / R.
+    Per rank, as they are per sample: rollouts, value samples, targets and truncation, GAE, the flow's noise, the
+    reward scaler's running returns. Merged, as they are batch statistics, to what one process would compute:
+    gradients (the mean of the ranks' minibatch means), each minibatch's advantage mean and std, the weights'
+    normalisation over the whole batch (Eq. 26), the normalisers', the reward scale's and --flow-scale's
+    statistics. Rank 0 logs, evaluates and checkpoints. One process (no torchrun): every method is the identity."""
+
+    def __init__(self, cuda=False, environ=os.environ):
+        self.world, self.rank = int(environ.get("WORLD_SIZE", 1)), int(environ.get("RANK", 0))
+        if self.world > 1 and not torch.distributed.is_initialized():
+            torch.distributed.init_process_group("nccl" if cuda else "gloo")
+
+    def sum(self, x):
+        if self.world > 1:
+            x = x.clone()
+            torch.distributed.all_reduce(x)
+        return x
+
+    def cat(self, x, dim=0):
+        """The ranks' x concatenated along dim, in rank order (the layout of one process's envs)."""
+        if self.world == 1:
+            return x
+        parts = [torch.empty_like(x) for _ in range(self.world)]
+        torch.distributed.all_gather(parts, x.contiguous())
+        return torch.cat(parts, dim)
+
+    def mean_std(self, x):
+        """x's mean and sample std over the union of the ranks' x."""
+        if self.world == 1:
+            return x.mean(), x.std()
+        n, s1, s2 = self.sum(torch.stack([torch.tensor(float(x.numel()), dtype=torch.float64, device=x.device),
+                                          x.double().sum(), x.double().pow(2).sum()]))
+        mean = s1 / n
+        return mean.float(), ((s2 - n * mean**2) / (n - 1)).clamp_min(0).sqrt().float()
+
+    def permutation(self, n, device):
+        return torch.randperm(n, device=device)
+
+    def average_grads(self, *modules):
+        if self.world == 1:
+            return
+        grads = [p.grad for m in modules for p in m.parameters() if p.grad is not None]
+        flat = torch.cat([g.reshape(-1) for g in grads]) / self.world
+        torch.distributed.all_reduce(flat)  # one call for every parameter
+        for g, part in zip(grads, flat.split([g.numel() for g in grads])):
+            g.copy_(part.view_as(g))
+
+    def any(self, flag):
+        return bool(self.sum(torch.tensor(float(bool(flag)))) > 0) if self.world > 1 else bool(flag)
+
+    def broadcast(self, obj):
+        """rank 0's obj on every rank (a barrier too: no rank goes on before all have arrived)."""
+        if self.world == 1:
+            return obj
+        box = [obj]
+        torch.distributed.broadcast_object_list(box, src=0)
+        torch.distributed.barrier()
+        return box[0]
+
+    def close(self):
+        if self.world > 1 and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
 
 
 def mirror_terms(actor, norm, raw_obs, act, old_logp, logratio, adv, weights, dist, mirror, args):
@@ -627,29 +702,77 @@ def mirror_terms(actor, norm, raw_obs, act, old_logp, logratio, adv, weights, di
     return pg_loss + args.mirror_coef * mirror_loss, mirror_loss
 
 
+ONE_PROCESS = DataParallel(environ={})
+
+
+def update(actor, critic, actor_opt, critic_opt, b, weights, iteration, args, norm, mirror=None, dp=ONE_PROCESS):
+    """K epochs of minibatch updates (Algorithm 1, lines 9-14): the critic's loss and the weighted PPO objective
+    (Eq. 25), one backward pass for both. b: the batch's tensors by name. Returns the last minibatch's losses."""
+    batch_size, minibatch_size = weights.numel(), weights.numel() // args.num_minibatches
+    critic.begin_update()
+    clipfracs, vclipfracs, mirror_loss = [], [], None
+    for epoch in range(args.update_epochs):
+        perm = dp.permutation(batch_size, weights.device)
+        for start in range(0, batch_size, minibatch_size):
+            mb = perm[start : start + minibatch_size]
+            v_loss = critic.loss(b["cobs"][mb], b["tgt"][mb])
+            if args.critic == "flow":
+                vclipfracs.append(critic.vclip_frac)
+
+            dist = actor.dist(b["obs"][mb])
+            newlogp = dist.log_prob(b["act"][mb]).sum(-1)
+            logratio = newlogp - b["logp"][mb]
+            mb_adv = b["adv"][mb]
+            if args.norm_adv:
+                mean, std = dp.mean_std(mb_adv)  # over the whole minibatch, every rank's part
+                mb_adv = (mb_adv - mean) / (std + 1e-8)
+            pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
+            if mirror is not None:
+                pg_loss, mirror_loss = mirror_terms(actor, norm, b["raw_obs"][mb], b["act"][mb], b["logp"][mb], logratio,
+                                                    mb_adv, weights[mb], dist, mirror, args)
+            entropy = dist.entropy().sum(-1).mean()
+            # Critic and actor share no parameters: one backward pass gives each its own gradient.
+            critic_opt.zero_grad(set_to_none=True)
+            actor_opt.zero_grad(set_to_none=True)
+            (v_loss + pg_loss - args.ent_coef * entropy).backward()
+            dp.average_grads(critic, actor)
+            nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
+            nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+            critic_opt.step()
+            if iteration > args.critic_warmup:  # --critic-warmup: a fresh critic first learns the policy
+                actor_opt.step()
+            with torch.no_grad():
+                approx_kl = ((logratio.exp() - 1) - logratio).mean()
+                clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean())
+    return {"value_loss": v_loss, "policy_loss": pg_loss, "entropy": entropy, "approx_kl": approx_kl,
+            "clipfrac": torch.stack(clipfracs).mean(), "mirror_loss": mirror_loss,
+            "vclip_frac": torch.stack(vclipfracs).mean() if vclipfracs else None}
+
+
 def train(args, quiet=False):
     """Algorithm 1. Run management (folder, checkpoints, resume and --init-from, signals, evaluation, logging)
     is the Runner at the bottom of the file; the loop calls it at the start and the end of each iteration."""
     run = Runner(args, quiet)
     if run.finished:
         return run.summary
-    device, N, T = run.device, args.num_envs, args.num_steps
+    dp = run.dp  # torchrun: this process's share of the envs; one process: all of them
+    device, N, T = run.device, args.num_envs // dp.world, args.num_steps
     batch_size, num_iterations = N * T, run.num_iterations
     minibatch_size = batch_size // args.num_minibatches
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
 
     env_kwargs = json.loads(args.env_kwargs)
-    env = envs.make(args.env, N, seed=args.seed, device=str(device), **env_kwargs)
+    env = envs.make(args.env, N, seed=args.seed + dp.rank * N, device=str(device), **env_kwargs)
     eval_env = envs.make(args.env, args.eval_episodes, seed=args.seed + 10_000, device=str(device), **env_kwargs) \
-        if args.eval_every else None
+        if args.eval_every and dp.rank == 0 else None
     obs_dim, cobs_dim, act_dim = env.obs_dim, env.critic_obs_dim, env.act_dim
     act_low, act_high = env.action_low.to(device), env.action_high.to(device)
     mirror = [torch.as_tensor(m, device=device, dtype=torch.long if i % 2 == 0 else torch.float32)
               for i, m in enumerate(env.mirror_maps())] if args.mirror_coef or args.mirror_augment else None
     bf16, bf16_speedup = args.bf16 == "on", None
     if args.critic == "flow" and args.bf16 == "auto":
-        bf16, bf16_speedup = (True, None) if device.type == "cuda" else bf16_is_faster(args.critic_hidden, cobs_dim)
+        bf16, bf16_speedup = dp.broadcast((True, None) if device.type == "cuda" else bf16_is_faster(args.critic_hidden, cobs_dim))
 
     actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_std).to(device)
     critic = make_critic(cobs_dim, args).to(device)
@@ -658,13 +781,15 @@ def train(args, quiet=False):
     obs_norm, cobs_norm = Normalizer(obs_dim).to(device), Normalizer(cobs_dim).to(device)
     norm = obs_norm if args.norm_obs else (lambda x: x)
     cnorm = cobs_norm if args.norm_obs else (lambda x: x)
-    scaler = RewardScaler(N, args.gamma, device)
+    scaler = RewardScaler(N, args.gamma, device, dp.cat)
     # fused Adam: one kernel for all parameters, ~20 % of the update time at the cpu preset's small networks
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
     global_step, iteration = run.start(env, eval_env, actor=actor, critic=critic, obs_norm=obs_norm,
                                        cobs_norm=cobs_norm, actor_opt=actor_opt, critic_opt=critic_opt, scaler=scaler,
                                        bf16=(bf16, bf16_speedup))
+    if dp.rank:  # the same initial networks on every rank (above), then a random stream of its own
+        torch.manual_seed(args.seed + (dp.rank << 32) + (iteration << 40))
 
     obs_buf = torch.zeros(T, N, obs_dim, device=device)
     cobs_buf = torch.zeros(T, N, cobs_dim, device=device)
@@ -701,7 +826,7 @@ def train(args, quiet=False):
                         trunc_idx.append(step * N + tr)
                         final_cobs.append(info["final_critic_obs"][tr])
                     run.record_step(info)
-                    global_step += N
+                    global_step += args.num_envs
             run.collected()
 
             # -- 2. value samples of every state of the iteration in one batched pass (lines 5-8):
@@ -718,74 +843,40 @@ def train(args, quiet=False):
                        if args.target == "paper" else  # --target mixture, --flow-scale: not in the paper
                        mixture_target(rew_buf, next_boots, term_buf, done_buf, args.gamma, args.gae_lambda))
             if args.flow_scale:
-                critic.update_scale(targets[..., 0], values)
+                critic.update_scale(dp.cat(targets[..., 0], 1), dp.cat(values, 1))
             returns = advantages + values
             # -- 4. CoV weights over the whole batch (Eq. 25-26); baselines and alpha = 0 use w = 1
             if kappa is not None and args.cov_alpha > 0:
-                weights = cov_weights(kappa[:batch_size], args.cov_alpha)  # s_0..s_{T-1} only, in buffer order
+                weights = cov_weights(kappa[:batch_size], args.cov_alpha, dp)  # s_0..s_{T-1} only, in buffer order
             else:
                 weights = torch.ones(batch_size, device=device)
 
             # -- 5. K epochs of minibatch updates of the critic and the weighted PPO objective (lines 9-14)
             b_raw_obs = obs_buf.reshape(-1, obs_dim)
-            b_obs, b_cobs = norm(b_raw_obs), cnorm(cobs_buf.reshape(-1, cobs_dim))
-            b_act, b_logp = act_buf.reshape(-1, act_dim), logp_buf.reshape(-1)
-            b_adv, b_tgt = advantages.reshape(-1), targets.reshape(batch_size, -1)
-            critic.begin_update()
-            clipfracs, vclipfracs, mirror_loss = [], [], None
-            for epoch in range(args.update_epochs):
-                perm = torch.randperm(batch_size, device=device)
-                for start in range(0, batch_size, minibatch_size):
-                    mb = perm[start : start + minibatch_size]
-                    v_loss = critic.loss(b_cobs[mb], b_tgt[mb])
-                    if args.critic == "flow":
-                        vclipfracs.append(critic.vclip_frac)
-
-                    dist = actor.dist(b_obs[mb])
-                    newlogp = dist.log_prob(b_act[mb]).sum(-1)
-                    logratio = newlogp - b_logp[mb]
-                    mb_adv = b_adv[mb]
-                    if args.norm_adv:
-                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                    pg_loss = weighted_ppo_loss(logratio, mb_adv, weights[mb], args.clip_coef)
-                    if mirror is not None:
-                        pg_loss, mirror_loss = mirror_terms(actor, norm, b_raw_obs[mb], b_act[mb], b_logp[mb], logratio,
-                                                            mb_adv, weights[mb], dist, mirror, args)
-                    entropy = dist.entropy().sum(-1).mean()
-                    # Critic and actor share no parameters: one backward pass gives each its own gradient.
-                    critic_opt.zero_grad(set_to_none=True)
-                    actor_opt.zero_grad(set_to_none=True)
-                    (v_loss + pg_loss - args.ent_coef * entropy).backward()
-                    nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
-                    nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
-                    critic_opt.step()
-                    if iteration > args.critic_warmup:  # --critic-warmup: a fresh critic first learns the policy
-                        actor_opt.step()
-                    with torch.no_grad():
-                        approx_kl = ((logratio.exp() - 1) - logratio).mean()
-                        clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean())
-            check_finite(iteration, v_loss, pg_loss, actor, critic)
+            batch = dict(raw_obs=b_raw_obs, obs=norm(b_raw_obs), cobs=cnorm(cobs_buf.reshape(-1, cobs_dim)),
+                         act=act_buf.reshape(-1, act_dim), logp=logp_buf.reshape(-1), adv=advantages.reshape(-1),
+                         tgt=targets.reshape(batch_size, -1))
+            losses = update(actor, critic, actor_opt, critic_opt, batch, weights, iteration, args, norm, mirror, dp)
+            check_finite(iteration, losses["value_loss"], losses["policy_loss"], actor, critic)
             # The normalisers move only between iterations: rollout, values and update see the same stats.
             if args.norm_obs:
-                obs_norm.update(obs_buf)
-                cobs_norm.update(cobs_buf)
+                obs_norm.update(dp.cat(obs_buf, 1))
+                cobs_norm.update(dp.cat(cobs_buf, 1))
 
             # -- 6. evaluation, logging, checkpoints
             var_y = returns.var()
             run.end_iteration(global_step, iteration, {
                 "charts/value_mean": values.mean().item(),
                 "charts/cov_mean": kappa[:batch_size].mean().item() if kappa is not None else float("nan"),
-                **{f"weights/{k}": v for k, v in weight_spread(weights, kappa[:batch_size] if kappa is not None
-                                                                else None).items()},
-                "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
-                "losses/entropy": entropy.item(), "losses/approx_kl": approx_kl.item(),
-                "losses/clipfrac": torch.stack(clipfracs).mean().item(),
+                **{f"weights/{k}": v for k, v in weight_spread(dp.cat(weights), dp.cat(kappa[:batch_size])
+                                                                if kappa is not None else None).items()},
+                **{f"losses/{k}": v.item() for k, v in losses.items() if v is not None},
                 "losses/explained_variance": (1 - (returns - values).var() / var_y).item() if var_y > 0 else float("nan"),
-                **({"losses/mirror_loss": mirror_loss.item()} if mirror_loss is not None else {}),
-                **({"losses/flow_loss": v_loss.item(), "losses/vclip_frac": torch.stack(vclipfracs).mean().item()}
-                   if args.critic == "flow" else {}),
+                **({"losses/flow_loss": losses["value_loss"].item()} if args.critic == "flow" else {}),
             })
-    return run.finish()
+    summary = run.finish()
+    dp.close()
+    return summary
 
 
 # ============================================================================= run management
@@ -996,13 +1087,15 @@ class Runner:
 
     def __init__(self, args, quiet=False):
         check_args(args)
-        self.args, self.quiet = args, quiet
+        self.dp = DataParallel(args.cuda and torch.cuda.is_available())  # torchrun: rank 0 alone writes and prints
+        self.args, self.quiet = args, quiet or self.dp.rank > 0
+        self.launcher = "python" if self.dp.world == 1 else f"torchrun --nproc_per_node {self.dp.world}"
         if args.threads:
             torch.set_num_threads(args.threads)
             envs.MujocoVecEnv.num_threads = args.threads  # MuJoCo's batch threads too
         self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
         self.ckpt = load_checkpoint(args.resume) if args.resume is not None else None
-        self.run_dir, _ = run_folder(args)
+        self.run_dir = self.dp.broadcast(run_folder(args)[0])  # its name has rank 0's clock
         self.ckpt_path = os.path.join(self.run_dir, "checkpoint.pt")
         self.batch_size = args.num_envs * args.num_steps
         self.num_iterations = args.total_timesteps // self.batch_size
@@ -1065,6 +1158,9 @@ class Runner:
             self.weight_history = [tuple(h) for h in ckpt.get("weight_history", [])]  # older checkpoints: none
             env.load_curriculum_state(ckpt.get("env_curriculum", {}))  # e.g. Go2Stairs' terrain levels
 
+        if self.dp.rank:  # the other ranks write nothing
+            self.writer = self.lock = types.SimpleNamespace(add_scalar=lambda *a: None, close=lambda: None)
+            return self.global_step, self.iteration
         os.makedirs(self.run_dir, exist_ok=True)
         self.lock = open(os.path.join(self.run_dir, ".lock"), "a")  # one process per run folder; the OS frees it
         try:  # when the process ends, however it ends
@@ -1086,7 +1182,7 @@ class Runner:
             print(f"{a.env}, critic {a.critic}, preset {a.preset}, seed {a.seed}, {self.device}{sampling}: "
                   f"{self.num_iterations - self.iteration} iterations of {a.num_envs}x{a.num_steps} to step "
                   f"{self.num_iterations * self.batch_size}\nrun folder: {self.run_dir}   stop with Ctrl-C, resume with: "
-                  f"python flowcritic.py --resume {self.ckpt_path}" + note, flush=True)
+                  f"{self.launcher} flowcritic.py --resume {self.ckpt_path}" + note, flush=True)
         return self.global_step, self.iteration
 
     def __enter__(self):
@@ -1101,7 +1197,7 @@ class Runner:
         return self
 
     def __exit__(self, kind, error, tb):
-        if kind is None and not all(os.path.isfile(os.path.join(self.run_dir, f)) for f in RUN_FILES[:2]):
+        if kind is None and not self.dp.rank and not all(os.path.isfile(os.path.join(self.run_dir, f)) for f in RUN_FILES[:2]):
             self.save()  # stopped before the first checkpoint, or a resumed run whose last export did not land
         for s, h in self.handlers.items():
             signal.signal(s, h)
@@ -1179,13 +1275,18 @@ class Runner:
                   f"(collect {collect:.2f}s learn {learn:.2f}s) v_loss {scalars['losses/value_loss']:.4f} "
                   + (f"cov {scalars['charts/cov_mean']:.3f} " if a.critic == "flow" else "")
                   + "".join(f"{k} {v:.3g} " for k, v in self.metrics.items()) + f"ETA {eta / 60:.1f} min", flush=True)
+        if self.dp.any(self.stop) and not self.stop:  # torchrun: a signal to one rank stops them all
+            self.stop.append(signal.SIGTERM)
         if iteration % a.checkpoint_every == 0 or iteration == self.num_iterations or self.stop or (
                 a.keep_every and iteration % a.keep_every == 0):
             self.save()
 
     def save(self):
         """checkpoint.pt (everything a resume needs) and policy.pt (the deployment policy), each written atomically;
-        with --keep-every, copies named by iteration, never overwritten."""
+        with --keep-every, copies named by iteration, never overwritten. torchrun: rank 0's (the networks and
+        statistics are the same on every rank; the other ranks' random streams restart from the seed on resume)."""
+        if self.dp.rank:
+            return
         a, s, env = self.args, self.state, self.env
         save_checkpoint(self.ckpt_path, {
             "format": CHECKPOINT_FORMAT, **{k: s[k].state_dict() for k in
@@ -1231,8 +1332,10 @@ class Runner:
             name = signal.Signals(self.stop[0]).name
             if not self.quiet and os.path.isfile(self.ckpt_path):
                 print(f"stopped by {name} at step {global_step}; checkpoint written; resume with: "
-                      f"python flowcritic.py --resume {self.ckpt_path}", flush=True)
+                      f"{self.launcher} flowcritic.py --resume {self.ckpt_path}", flush=True)
             summary["stopped_by"] = name
+            return summary
+        if self.dp.rank:
             return summary
         write_atomic(os.path.join(self.run_dir, "summary.json"), json.dumps(summary).encode())
         return summary
@@ -1270,6 +1373,10 @@ def check_args(args):
         need(len(h) > 0 and min(h) >= 1, f"--{name.replace('_', '-')} must be one or more widths >= 1, got {h}")
     need((args.num_envs * args.num_steps) % args.num_minibatches == 0,
          f"batch {args.num_envs}x{args.num_steps} is not divisible by {args.num_minibatches} minibatches")
+    world = int(os.environ.get("WORLD_SIZE", 1))  # torchrun: each rank holds num_envs / world of the envs
+    need(args.num_envs % world == 0 and (args.num_envs // world * args.num_steps) % args.num_minibatches == 0,
+         f"--num-envs {args.num_envs} over {world} torchrun processes: each needs the same number of envs and a "
+         f"batch divisible by {args.num_minibatches} minibatches")
     need(args.total_timesteps >= args.num_envs * args.num_steps,
          f"--total-timesteps {args.total_timesteps} is less than one batch of {args.num_envs}x{args.num_steps}")
     need(args.num_envs * args.num_steps // args.num_minibatches >= 2,
@@ -1381,7 +1488,8 @@ def main():
         summary = train(parse_args(sys.argv[1:]))
     except (ValueError, Diverged, OSError) as e:  # bad input (before any work), a diverged run, a full disk: one line
         sys.exit(f"error: {e}")
-    print(json.dumps(summary))
+    if int(os.environ.get("RANK", 0)) == 0:  # torchrun: one summary line
+        print(json.dumps(summary))
     if "stopped_by" in summary:
         sys.exit(128 + signal.Signals[summary["stopped_by"]].value)
 

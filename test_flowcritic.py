@@ -1146,6 +1146,108 @@ def test_mistyped_flags_and_envs_get_the_nearest_name():
     assert p.stderr.startswith("error: unknown env 'HalfCheeta' (did you mean HalfCheetah?); valid: "), p.stderr
 
 
+# ---------------------------------------------------------------- torchrun: data-parallel training
+
+# One update's worth of state, built the same in every process; rank r holds rows [r B/R, (r+1) B/R) of the
+# batch. The flow's per-sample noise is made a function of the sample (its target), so that a sample draws the
+# same noise on a rank as in one process; each rank's permutations come from a seed of its own, and the one
+# process takes each minibatch as the union of the ranks' (DataParallel.permutation is the seam).
+_DP_WORKER = r'''
+import os, sys
+import torch
+sys.path.insert(0, sys.argv[2])
+import flowcritic as fc
+
+torch.randn_like = lambda z: torch.sin(z * 91.7 + 0.3) * 1.7  # the flow loss's eps and t, per sample
+torch.rand_like = lambda z: torch.sigmoid(torch.cos(z * 37.1) * 3.0)
+R, B, OBS, ACT = 2, 64, 5, 3
+args = fc.Args(env="Hopper", critic="flow", num_minibatches=4, update_epochs=2, actor_hidden=(16, 16),
+               critic_hidden=(16, 16), cov_alpha=30.0, n_samples=4, trunc_m=1, flow_scale=True, threads=1)
+g = torch.Generator().manual_seed(0)
+data = dict(raw_obs=torch.randn(B, OBS, generator=g), cobs=torch.randn(B, OBS, generator=g),
+            act=torch.randn(B, ACT, generator=g), logp=-torch.rand(B, generator=g) * 3,
+            adv=torch.randn(B, generator=g) * 2 + 0.5, tgt=torch.randn(B, 1, generator=g) * 0.1 + 1.0)
+kappa, values = torch.rand(B, generator=g) * 0.2, torch.randn(B, generator=g) * 0.1 + 1.0
+rewards = torch.randn(6, 8, generator=g)  # 6 steps of 8 envs for the reward scale
+
+
+class Ranks(fc.DataParallel):
+    calls = 0
+
+    def perms(self, n):  # rank r's permutation of its n samples in update call k
+        Ranks.calls += 1
+        return [torch.randperm(n, generator=torch.Generator().manual_seed(100 * Ranks.calls + r)) for r in range(R)]
+
+    def permutation(self, n, device):
+        return self.perms(n)[self.rank]
+
+
+class Union(Ranks):  # one process: each minibatch is the union of the ranks' minibatches
+    def permutation(self, n, device):
+        m = n // R // args.num_minibatches
+        perms = [p + r * (n // R) for r, p in enumerate(self.perms(n // R))]
+        return torch.cat([p[i * m:(i + 1) * m] for i in range(args.num_minibatches) for p in perms])
+
+
+dp = Ranks() if "WORLD_SIZE" in os.environ else Union(environ={})
+world, rank = (R, dp.rank) if dp.world > 1 else (1, 0)
+rows = slice(rank * B // world, (rank + 1) * B // world)
+torch.manual_seed(1)
+actor, critic = fc.Actor(OBS, ACT, args.actor_hidden, 1.0), fc.make_critic(OBS, args)
+obs_norm = fc.Normalizer(OBS)
+actor_opt = torch.optim.Adam(actor.parameters(), lr=3e-3, eps=1e-5)
+critic_opt = torch.optim.Adam(critic.parameters(), lr=3e-3, eps=1e-5)
+scaler = fc.RewardScaler(8 // world, 0.99, "cpu", dp.cat)
+for r in rewards:
+    scaler(r[rank * 8 // world:(rank + 1) * 8 // world].double(), torch.zeros(8 // world, dtype=torch.bool))
+obs_norm.update(dp.cat(data["raw_obs"][rows]))
+critic.update_scale(dp.cat(data["tgt"][rows, 0]), dp.cat(values[rows]))
+weights = fc.cov_weights(kappa[rows], args.cov_alpha, dp)
+b = {k: v[rows] for k, v in data.items()}
+b["obs"] = obs_norm(b["raw_obs"])
+fc.update(actor, critic, actor_opt, critic_opt, b, weights, 1, args, obs_norm, None, dp)
+torch.save(dict(actor=actor.state_dict(), critic=critic.state_dict(), obs_norm=obs_norm.state_dict(),
+                scale=scaler.stats.state_dict(), weights=dp.cat(weights)), os.path.join(sys.argv[1], f"{world}_{rank}.pt"))
+'''
+
+
+def test_two_torchrun_ranks_update_as_one_process_whose_minibatches_are_their_union(tmp_path):
+    worker = tmp_path / "worker.py"
+    worker.write_text(_DP_WORKER)
+    subprocess.run([sys.executable, str(worker), str(tmp_path), str(ROOT)], check=True, capture_output=True)
+    p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                        str(worker), str(tmp_path), str(ROOT)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    one, r0, r1 = (torch.load(tmp_path / f"{n}.pt") for n in ("1_0", "2_0", "2_1"))
+    ref = torch.load(tmp_path / "1_0.pt")
+    for part in ("actor", "critic", "obs_norm", "scale"):
+        for k, v in one[part].items():
+            assert torch.equal(r0[part][k], r1[part][k]), (part, k)  # the ranks agree exactly
+            assert torch.allclose(r0[part][k].double(), v.double(), rtol=1e-4, atol=1e-5), (part, k)
+    assert torch.allclose(r0["weights"], one["weights"], rtol=1e-5) and abs(one["weights"].mean() - 1) < 1e-5
+    moved = [k for k, v in one["actor"].items() if not torch.equal(v, fc.Actor(5, 3, (16, 16), 1.0).state_dict()[k])]
+    assert moved and ref["weights"].std() > 0.05  # the update moved the actor; the weights weight (alpha 30)
+
+
+def test_torchrun_trains_logs_and_checkpoints_once_and_resumes(tmp_path):
+    run = tmp_path / "run"
+    launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+              str(ROOT / "flowcritic.py")]
+    p = subprocess.run(launch + tiny_cli(env="HalfCheetah", eval_every=256, total_timesteps=512) + ["--run-dir", str(run)],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.count("iter 4/4 step 512") == 1 and p.stdout.count('"global_step": 512') == 1, p.stdout
+    assert len(list(run.glob("events.out.tfevents.*"))) == 1 and not list(run.glob("*.tmp*"))
+    assert json.loads((run / "summary.json").read_text())["global_step"] == 512
+    p = subprocess.run(launch + ["--resume", str(run / "checkpoint.pt"), "--total-timesteps", "1024"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    s = json.loads((run / "summary.json").read_text())
+    assert s["global_step"] == 1024 and s["resumed"] and [x for x, _ in s["eval_curve"]] == [0, 256, 512, 768, 1024]
+    p = subprocess.run(launch + tiny_cli(num_envs=3) + ["--run-dir", str(tmp_path / "odd")], capture_output=True, text=True)
+    assert p.returncode != 0 and "--num-envs 3 over 2 torchrun processes" in p.stderr and not (tmp_path / "odd").exists()
+
+
 # ---------------------------------------------------------------- evaluation protocol
 
 def test_evaluation_uses_the_mean_action_and_a_frozen_normaliser():
