@@ -14,6 +14,7 @@ import json
 import math
 import os
 import pathlib
+import shlex
 import signal
 import subprocess
 import sys
@@ -2464,6 +2465,23 @@ def test_grid_driver_resumes_interrupted_runs_and_skips_finished_ones(tmp_path):
     assert (tmp_path / "out" / "curves.png").exists()
 
 
+def test_grid_lists_pending_runs_as_commands_that_run_at_once_and_append_under_a_lock(tmp_path):
+    (tmp_path / "out").mkdir()
+    p = _grid(tmp_path, "--list")
+    cmds = p.stdout.splitlines()
+    assert p.returncode == 0 and len(cmds) == 2 and all(" --run Hopper " in c for c in cmds), p.stdout + p.stderr
+    procs = [subprocess.Popen(shlex.split(c), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for c in cmds]
+    outs = [pr.communicate(timeout=300)[0] for pr in procs]  # two scheduler tasks at once
+    assert all(pr.returncode == 0 for pr in procs), outs
+    rows = grid.read_csv(str(tmp_path / "out" / "runs.csv"), grid.RUN_COLUMNS)  # valid: one header, whole rows
+    assert sorted(r["critic"] for r in rows) == ["flow", "mse"]
+    assert len(grid.read_csv(str(tmp_path / "out" / "curves.csv"), grid.CURVE_COLUMNS)) == 6
+    assert _grid(tmp_path, "--list").stdout == ""  # nothing pending; a finished run asked again runs nothing
+    again = subprocess.run(shlex.split(cmds[0]), capture_output=True, text=True)
+    assert again.returncode == 0 and "1 of 1 runs done" in again.stdout
+    assert len(grid.read_csv(str(tmp_path / "out" / "runs.csv"), grid.RUN_COLUMNS)) == 2
+
+
 def test_grid_driver_stopped_by_a_signal_keeps_its_runs_and_starts_nothing(tmp_path):
     cmd = [sys.executable, str(ROOT / "results" / "grid.py"), "--out", str(tmp_path / "out"), "--runs-dir",
            str(tmp_path / "runs"), "--readme", "", "--only", "main", "--tasks", "Hopper", "--seeds", "2",
@@ -2996,6 +3014,9 @@ BAD_CLI = [
     ("flowcritic.py", ["--resume", "{inputs}/unknown_key.pt"]),  # a setting this version does not have
     ("results/grid.py", ["--tasks", "Nope"]),
     ("results/grid.py", ["--jobs", "two"]),
+    ("results/grid.py", ["--run", "Hopper", "flow", "nope", "1", "--out", "{tmp}"]),  # an unknown variant
+    ("results/grid.py", ["--run", "Hopper", "flow", "cpu", "0", "--out", "{tmp}"]),
+    ("results/grid.py", ["--list", "--report", "--out", "{tmp}"]),  # two modes at once
     ("results/grid.py", ["--steps", "16"]),  # a quick grid into the repository's results/ and runs/grid/
     ("results/grid.py", ["--extra", "--num-envs 2", "--out", "{tmp}"]),  # its runs still in runs/grid/
     ("results/grid.py", ["--extra", '--env "unclosed', "--out", "{tmp}", "--runs-dir", "{tmp}/runs"]),  # shlex's error

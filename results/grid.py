@@ -2,11 +2,17 @@
 
     python results/grid.py --jobs 2        # run what is missing (resumable), then rebuild the report
     python results/grid.py --report        # only rebuild figures, the README tables and aggregate.json from the CSVs
+    python results/grid.py --list          # one command per pending run, for GNU parallel, a SLURM array, Ray
 
 A finished run is one row of results/runs.csv (its evaluations go to results/curves.csv) and is never
 run again; an interrupted run resumes from its checkpoint in runs/grid/. Each run is one
 `flowcritic.py` process with --threads 1 (two OpenMP threads per process collapse small matmuls
 when the cores are shared). The report (figures, README table) is rebuilt from the CSVs alone.
+
+Beyond one machine: --list prints each pending run as one self-contained command (`grid.py --run ENV
+CRITIC VARIANT SEED` with the folders spelled out), which runs it or resumes it and appends its row under
+the results folder's lock, so that any number of them can run at once, anywhere the folders are shared
+(results/benchmarks.md has a SLURM array); --report then reads the union.
 
 Nothing counts unchecked: every CSV row is validated first (its header, types, ranges, a known task,
 critic and variant, integer seeds, no run twice), and a bad one is refused in one line naming the
@@ -193,7 +199,9 @@ def command(job, run_dir, steps, extra):
 
 
 def record(job, run_dir, out):
-    """A finished run -> one row of runs.csv and its evaluation points in curves.csv."""
+    """A finished run -> one row of runs.csv and its evaluation points in curves.csv, appended under the results
+    folder's lock (runs started by --jobs, by --run commands on other machines, at once); a run already
+    there (the same run recorded twice) is left as it is."""
     s = json.load(open(os.path.join(run_dir, "summary.json")))
     env, critic, variant, seed = job
     row = dict(env=env, critic=critic, variant=variant, seed=seed, steps=s["global_step"],
@@ -202,9 +210,13 @@ def record(job, run_dir, out):
                # where the run started (flowcritic.py records it; runs before that: the driver's commit, unknown)
                clean="unknown" if s.get("clean") is None else s["clean"],
                resumed="unknown" if s.get("resumed") is None else s["resumed"])
-    append_csv(os.path.join(out, "curves.csv"), CURVE_COLUMNS,
-               [dict(env=env, critic=critic, variant=variant, seed=seed, step=st, eval_return=r) for st, r in s["eval_curve"]])
-    append_csv(os.path.join(out, "runs.csv"), RUN_COLUMNS, [row])  # last: a row means the run is complete
+    with open(os.path.join(out, ".append.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # freed when the file closes, or by the OS if the process dies
+        if tuple(job) in {key(r) for r in read_csv(os.path.join(out, "runs.csv"), RUN_COLUMNS)}:
+            return row
+        append_csv(os.path.join(out, "curves.csv"), CURVE_COLUMNS,
+                   [dict(env=env, critic=critic, variant=variant, seed=seed, step=st, eval_return=r) for st, r in s["eval_curve"]])
+        append_csv(os.path.join(out, "runs.csv"), RUN_COLUMNS, [row])  # last: a row means the run is complete
     return row
 
 
@@ -213,9 +225,20 @@ def run_dir_of(job, runs_dir):
     return os.path.join(runs_dir, variant, f"{env}_{critic}_s{seed}")
 
 
-def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
+def pending(jobs, out):
     done = {key(r) for r in read_csv(os.path.join(out, "runs.csv"), RUN_COLUMNS)}
-    todo = [j for j in jobs if j not in done]
+    return [j for j in jobs if j not in done]
+
+
+def list_commands(jobs, out, runs_dir, steps, extra):
+    """One shell line per pending run: `grid.py --run` with everything it needs spelled out."""
+    for job in pending(jobs, out):
+        say(shlex.join([sys.executable, os.path.abspath(__file__), "--run", *map(str, job), "--out", os.path.abspath(out),
+                        "--runs-dir", os.path.abspath(runs_dir), "--steps", str(steps)] + (["--extra", shlex.join(extra)] if extra else [])))
+
+
+def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
+    todo = pending(jobs, out)
     todo.sort(key=lambda j: not os.path.isfile(os.path.join(run_dir_of(j, runs_dir), "checkpoint.pt")))  # resume first
     say(f"{len(jobs) - len(todo)} of {len(jobs)} runs done; {len(todo)} to run, {n_jobs} at a time")
     running, stop = {}, []
@@ -616,11 +639,16 @@ def main():
     p.add_argument("--seeds", type=int, default=5, help="seeds of flow and mse (the baselines get min(3, this))")
     p.add_argument("--only", nargs="+", default=list(PARTS), choices=PARTS, help="parts of the grid to run")
     p.add_argument("--extra", default="", help="extra flowcritic.py flags for new runs (e.g. for a quick test)")
+    p.add_argument("--list", action="store_true", help="print one self-contained command per pending run, run nothing")
+    p.add_argument("--run", nargs=4, metavar=("ENV", "CRITIC", "VARIANT", "SEED"),
+                   help="run (or resume) this one run and append its row (what --list prints)")
     p.add_argument("--random-returns", action="store_true",
                    help="only measure the random-policy returns that normalise the aggregates, and print them")
     p.add_argument("--fewer-runs", action="store_true",
                    help="rewrite the README table even if it then reports fewer runs than it does now")
     a = p.parse_args()
+    if sum(map(bool, (a.report, a.list, a.run, a.random_returns))) > 1:
+        sys.exit("error: --report, --list, --run and --random-returns are different modes: give one")
     if a.random_returns:
         return say(json.dumps(random_returns(a.tasks)))
     try:
@@ -642,6 +670,15 @@ def main():
         sys.exit(f"error: --out {a.out} is not a writable folder")
     for name, columns in (("runs.csv", RUN_COLUMNS), ("curves.csv", CURVE_COLUMNS)):
         read_csv(os.path.join(a.out, name), columns)  # a bad row is refused before the lock or any run
+    if a.run:
+        env, critic, variant, seed = a.run
+        if env not in TASKS or critic not in NAMES or variant not in VARIANTS or not seed.isdigit() or int(seed) < 1:
+            sys.exit(f"error: --run {' '.join(a.run)}: expected a task ({', '.join(TASKS)}), a critic ({', '.join(NAMES)}), "
+                     f"a variant ({', '.join(VARIANTS)}) and a seed >= 1")
+        return run_grid([(env, critic, variant, int(seed))], a.out, a.runs_dir, a.steps, extra, 1)
+    if a.list:
+        jobs = grid(tuple(a.tasks), range(1, a.seeds + 1), range(1, min(3, a.seeds) + 1), a.only)
+        return list_commands(jobs, a.out, a.runs_dir, a.steps, extra)
     if not a.report:
         lock = open(os.path.join(a.out, ".grid.lock"), "w")
         try:
