@@ -6,6 +6,8 @@
     python go2_deploy.py --terrain clutter --seed 3      # sticks and balls (<= 4 cm) strewn on the floor
     python go2_deploy.py --policy assets/go2/policy_stairs.pt --terrain stairs --rise 0.15 --cmd 0.5 0 0 \
         --duration 10 --heading-hold                     # 6 steps up, the heading held from the IMU
+    python go2_deploy.py --policy assets/go2/policy.onnx # the same policy as ONNX (onnxruntime)
+    python go2_deploy.py --policy runs/RUN/policy.pt --export-onnx runs/RUN/policy.onnx   # convert, then exit
 
 Each control period: read the sensors (IMU, joint encoders) -> build the observation -> run the policy ->
 joint targets; then the PD turns targets into torques at PHYSICS_HZ until the next period (the policy's rate,
@@ -20,11 +22,13 @@ this loop); motor dynamics; the fall check ignores the clutter's height.
 import contextlib
 import io
 import json
+import logging
 import math
 import os
 import signal
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -66,7 +70,10 @@ STAIRS_STEPS, STAIRS_TREAD, STAIRS_WIDTH, STAIRS_PLATFORM = 6, 0.3, 3.0, 4.0  # 
 @dataclass
 class Args:
     policy: str = str(REPO / "assets/go2/policy.pt")
-    """exported policy (TorchScript with metadata.json, format flowcritic-policy/1)"""
+    """exported policy (format flowcritic-policy/1): TorchScript with metadata.json, or .onnx with the same
+    metadata (run with onnxruntime)"""
+    export_onnx: str | None = None
+    """write --policy (TorchScript) as ONNX to this new file, normaliser inside and the same metadata, then exit"""
     xml: str = str(REPO / "assets/go2/scene.xml")
     """MuJoCo scene with a Go2 using Menagerie joint names and motor actuators"""
     cmd: tuple[float, float, float] | None = None
@@ -162,15 +169,46 @@ def check_args(args):
 
 
 # ----------------------------------------------------------------------------- the policy and its metadata
-def load_policy(path):
-    """The TorchScript policy and its metadata, checked against each other; the JIT warmed up."""
-    if not Path(path).is_file():
-        raise DeployError(f"policy file not found: {path}")
+def load_torchscript(path):
     extra = {"metadata.json": ""}
     try:
         policy = torch.jit.load(path, map_location="cpu", _extra_files=extra)
     except Exception as e:
         raise DeployError(f"cannot load policy {path}: not a TorchScript file ({str(e).split('.')[0]})")
+    try:
+        policy = torch.jit.optimize_for_inference(torch.jit.freeze(policy.eval()))
+    except Exception:
+        pass  # an unfreezable module still runs, only a little slower
+    return policy, extra["metadata.json"]
+
+
+class OnnxPolicy:
+    """An ONNX policy in onnxruntime, called as the TorchScript one is: a tensor [B, obs_dim] in, one out."""
+
+    def __init__(self, path):
+        import onnxruntime
+
+        try:
+            self.session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
+        except Exception as e:
+            raise DeployError(f"cannot load policy {path}: not an ONNX model ({str(e).splitlines()[0][:200]})")
+        self.input = self.session.get_inputs()[0].name
+        self.metadata = self.session.get_modelmeta().custom_metadata_map.get("metadata.json", "")
+
+    def __call__(self, obs):
+        return torch.from_numpy(self.session.run(None, {self.input: obs.numpy()})[0])
+
+
+def load_policy(path):
+    """The policy (TorchScript or ONNX) and its metadata, checked against each other; the JIT warmed up."""
+    if not Path(path).is_file():
+        raise DeployError(f"policy file not found: {path}")
+    if str(path).endswith(".onnx"):
+        policy = OnnxPolicy(path)
+        extra = {"metadata.json": policy.metadata}
+    else:
+        policy, text = load_torchscript(path)
+        extra = {"metadata.json": text}
     try:
         meta = json.loads(extra["metadata.json"])
     except ValueError:
@@ -185,10 +223,6 @@ def load_policy(path):
         raise DeployError(f"policy {path}: metadata lacks {e}")
     except (TypeError, ValueError) as e:
         raise DeployError(f"policy {path}: metadata {e}")
-    try:
-        policy = torch.jit.optimize_for_inference(torch.jit.freeze(policy.eval()))
-    except Exception:
-        pass  # an unfreezable module still runs, only a little slower
     try:
         with torch.inference_mode():
             for _ in range(20):  # the profiling executor optimises the graph over the first calls
@@ -773,7 +807,75 @@ def json_safe(x):
     return x
 
 
+class EagerPolicy(torch.nn.Module):
+    """A TorchScript policy rebuilt from its tensors as plain torch modules, for torch.onnx's exporter (which takes
+    no TorchScript): clamp((obs - mean) / sqrt(var + 1e-8), -clip, clip), then the Tanh MLP of the actor's mean."""
+
+    def __init__(self, scripted):
+        super().__init__()
+        sd = {k: v.detach().clone() for k, v in scripted.state_dict().items()}
+        self.register_buffer("mean", sd["obs_norm.mean"])
+        self.register_buffer("var", sd["obs_norm.var"])
+        self.clip = float(scripted.obs_norm.clip)
+        n = len([k for k in sd if k.startswith("actor_mean.") and k.endswith(".weight")])
+        layers = []
+        for i in range(n):
+            w, b = sd[f"actor_mean.{2 * i}.weight"], sd[f"actor_mean.{2 * i}.bias"]
+            lin = torch.nn.Linear(w.shape[1], w.shape[0])
+            lin.weight.data, lin.bias.data = w, b
+            layers += [lin] + ([torch.nn.Tanh()] if i < n - 1 else [])
+        self.net = torch.nn.Sequential(*layers)
+
+    def forward(self, obs):
+        return self.net(torch.clamp((obs - self.mean) / torch.sqrt(self.var + 1e-8), -self.clip, self.clip))
+
+
+def export_onnx(src, dst):
+    """--export-onnx: --policy as ONNX (opset 18, dynamic batch), its metadata.json in the model's metadata;
+    refused if the rebuilt module does not reproduce the TorchScript one's actions, or if dst exists."""
+    if os.path.exists(dst):
+        raise DeployError(f"--export-onnx {dst} exists; it is not overwritten")
+    if str(src).endswith(".onnx"):
+        raise DeployError("--export-onnx converts a TorchScript --policy; this one is ONNX already")
+    folder = os.path.dirname(os.path.abspath(dst))
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+        raise DeployError(f"--export-onnx {dst}: {folder} is not a writable folder")
+    policy, meta = load_policy(src)
+    scripted = torch.jit.load(src, map_location="cpu")
+    try:
+        eager = EagerPolicy(scripted).eval()
+    except (KeyError, AttributeError) as e:
+        raise DeployError(f"policy {src} is not the normaliser + Tanh MLP that --export-onnx rebuilds (no {e})")
+    x = torch.randn(256, meta["obs_dim"], generator=torch.Generator().manual_seed(0)) * 2
+    with torch.inference_mode():
+        gap = (eager(x) - scripted(x)).abs().max().item()
+    if not gap <= 1e-5:
+        raise DeployError(f"policy {src}: the rebuilt module is {gap:.2g} off the TorchScript one; not exported")
+    import onnx
+
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")
+        logging.getLogger("torch.onnx").setLevel(logging.ERROR)  # its notes on optional torchvision ops
+        program = torch.onnx.export(eager, (x[:1],), dynamo=True, opset_version=18, input_names=["obs"],
+                                    output_names=["action"], dynamic_shapes={"obs": {0: torch.export.Dim("batch")}})
+    model = program.model_proto
+    onnx.helper.set_model_props(model, {"metadata.json": json.dumps(meta)})
+    tmp = f"{dst}.tmp{os.getpid()}"
+    try:
+        onnx.save(model, tmp)
+        os.replace(tmp, dst)  # a whole file or none
+    except OSError as e:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise DeployError(f"--export-onnx {dst}: {e.strerror or e}")
+    onnx_actions = OnnxPolicy(dst)(x)
+    print(f"wrote {dst}: ONNX opset 18, max |action - TorchScript's| {(onnx_actions - scripted(x)).abs().max().item():.2g} "
+          f"over 256 observations")
+
+
 def run(args):
+    if args.export_onnx is not None:
+        return export_onnx(args.policy, args.export_onnx)
     check_args(args)
     torch.set_num_threads(1)
     policy, meta = load_policy(args.policy)

@@ -2198,6 +2198,39 @@ def test_deploy_stairs_fall_height_is_measured_from_the_lowest_tread_under_the_h
     np.testing.assert_allclose(heights, [(6, 1.0 - 5 * 0.15), (6, 1.0 - 5 * 0.15), (6, 1.0 - 6 * 0.15), (0, 1.0)])
 
 
+@pytest.mark.parametrize("name", ["policy", "policy_stairs"])
+def test_shipped_onnx_policies_act_as_their_torchscript_ones(name):
+    script, meta = go2_deploy.load_policy(str(ROOT / "assets" / "go2" / f"{name}.pt"))
+    onnx_policy, onnx_meta = go2_deploy.load_policy(str(ROOT / "assets" / "go2" / f"{name}.onnx"))
+    assert onnx_meta == meta
+    obs = torch.randn(512, meta["obs_dim"], generator=torch.Generator().manual_seed(1)) * 3  # the clamp binds too
+    with torch.inference_mode():
+        a, b = script(obs), onnx_policy(obs)
+    assert a.shape == b.shape == (512, 12) and (a - b).abs().max() < 1e-4, (a - b).abs().max()
+
+
+def test_export_onnx_converts_a_policy_that_then_deploys_and_refuses_to_overwrite(tmp_path):
+    src = _untrained_policy(tmp_path / "p.pt", out_gain=30.0)  # actions large enough to differ
+    dst = tmp_path / "p.onnx"
+    p = _python(DEPLOY, "--policy", src, "--export-onnx", str(dst))
+    assert p.returncode == 0 and p.stdout.startswith(f"wrote {dst}") and p.stderr == "", p.stdout + p.stderr
+    (script, _), (onnx_policy, meta) = go2_deploy.load_policy(src), go2_deploy.load_policy(str(dst))
+    obs = torch.randn(64, 45, generator=torch.Generator().manual_seed(2))
+    assert meta == _go2_metadata() and (script(obs) - onnx_policy(obs)).abs().max() < 1e-4
+    runs = [json.loads(_python(DEPLOY, "--policy", f, "--duration", "1").stdout.splitlines()[-1]) for f in (src, str(dst))]
+    assert runs[0]["fell"] == runs[1]["fell"] and np.allclose(runs[0]["segments"][0]["vel"], runs[1]["segments"][0]["vel"],
+                                                              atol=0.02), runs
+    before = dst.read_bytes()
+    for argv, msg in ((["--policy", src, "--export-onnx", str(dst)], "exists; it is not overwritten"),
+                      (["--policy", str(dst), "--export-onnx", str(tmp_path / "q.onnx")], "ONNX already")):
+        p = _python(DEPLOY, *argv)
+        assert p.returncode != 0 and msg in p.stderr and len(p.stderr.splitlines()) == 1, p.stderr
+    assert dst.read_bytes() == before and not (tmp_path / "q.onnx").exists()
+    (tmp_path / "garbage.onnx").write_bytes(b"\x00not a model" * 100)
+    with pytest.raises(go2_deploy.DeployError, match="not an ONNX model"):
+        go2_deploy.load_policy(str(tmp_path / "garbage.onnx"))
+
+
 def test_deploy_refuses_bad_policy_without_traceback(tmp_path):
     _untrained_policy(tmp_path / "obs48.pt", net_obs_dim=48)  # metadata says 45, the network wants 48
     _untrained_policy(tmp_path / "meta48.pt", net_obs_dim=48, meta_obs_dim=48)  # obs_dim != sum of obs_terms
@@ -2920,6 +2953,9 @@ BAD_CLI = [
     ("go2_deploy.py", ["--physics-hz", "0"]),
     ("go2_deploy.py", ["--physics-hz", "333"]),  # not a multiple of the policy's 50 Hz
     ("go2_deploy.py", ["--policy", "{inputs}/garbage.pt"]),
+    ("go2_deploy.py", ["--policy", "{inputs}/garbage.onnx"]),
+    ("go2_deploy.py", ["--export-onnx", "{tmp}/no/such/folder/p.onnx"]),
+    ("results/go2_eval.py", ["--export-onnx", "{tmp}/p.onnx"]),  # the converter is go2_deploy.py's
     ("go2_deploy.py", ["--policy", "{inputs}/ant.pt"]),  # ours, but for another task
     ("go2_deploy.py", ["--xml", _GYM_ANT_XML]),  # an MJCF that is not a Go2
     ("go2_deploy.py", ["--viewer"]),  # run without a display
@@ -3040,6 +3076,7 @@ BAD_CLI = [
 def _bad_inputs(tmp_path_factory):
     folder = tmp_path_factory.mktemp("bad_inputs")
     (folder / "garbage.pt").write_bytes(b"\x00not a policy" * 100)
+    (folder / "garbage.onnx").write_bytes(b"\x00not a model" * 100)
     (folder / "notes.txt").write_text("a file, not a folder\n")
     torch.save({"format": fc.CHECKPOINT_FORMAT}, folder / "partial.pt")
     fc.train(tiny_args(folder / "run", total_timesteps=128), quiet=True)

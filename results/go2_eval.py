@@ -90,6 +90,8 @@ class Args(go2_deploy.Args):
 def check_args(args):
     """go2_deploy's checks, and the harness's, before anything is loaded, opened or written."""
     go2_deploy.check_numbers(args)
+    if args.export_onnx is not None:
+        raise DeployError("--export-onnx is go2_deploy.py's: python go2_deploy.py --policy P --export-onnx OUT")
     if not 1 <= args.trials <= 10000:
         raise DeployError(f"--trials must be in [1, 10000], got {args.trials}")
     if args.terrain == "flat" and not args.sensor_noise and (args.seed != Args.seed or args.trials > 1):
