@@ -2641,6 +2641,40 @@ def test_grid_iqm_and_probability_of_improvement_against_direct_formulas():
     assert agg["FlowCritic"]["p_improvement"][2] == 1.0 and agg["FlowCritic"]["p_improvement"][1] >= 0.5
 
 
+def test_grid_records_the_weights_spread_merges_another_folder_and_tables_the_variants(tmp_path):
+    mine, theirs = tmp_path / "mine", tmp_path / "theirs"
+    for folder in (mine, theirs):
+        folder.mkdir()
+    stats = {k: {"mean": 0.5 + i / 10, "last_tenth": 0.9} for i, k in enumerate(grid.WEIGHT_STATS)}
+    for job, folder in ((("Hopper", "flow", "cpu", 1), mine), (("Hopper", "mse", "cpu", 1), mine),
+                        (("Hopper", "mse", "cpu", 2), mine), (("Hopper", "flow", "cpu", 2), theirs),
+                        (("Hopper", "flow", "calibrated", 1), theirs), (("Hopper", "flow", "calibrated", 2), theirs)):
+        run = tmp_path / "runs" / "_".join(map(str, job))
+        run.mkdir(parents=True)
+        (run / "summary.json").write_text(json.dumps(dict(
+            global_step=256, eval_return=10.0 * job[3] + (job[1] == "flow"), episodic_return=1.0, wall_s=1.0, sps=256,
+            cpu="x", bf16=False, eval_curve=[[0, 1.0], [256, 2.0]], commit="abc", clean=True, resumed=False,
+            weights=stats if job[1] == "flow" else {k: {"mean": None, "last_tenth": None} for k in grid.WEIGHT_STATS})))
+        grid.record(job, str(run), str(folder))
+        grid.record(job, str(run), str(folder))  # recorded twice: kept once
+    weights = grid.read_csv(str(theirs / "weights.csv"), grid.WEIGHT_COLUMNS)
+    assert len(weights) == 3 and float(weights[0]["p5_all"]) == 0.5 and float(weights[0]["cov_p95_last"]) == 0.9
+    assert len(grid.read_csv(str(mine / "weights.csv"), grid.WEIGHT_COLUMNS)) == 1  # PPO has no weights
+    p = subprocess.run([sys.executable, str(ROOT / "results" / "grid.py"), "--merge", str(theirs), "--out", str(mine),
+                        "--readme", ""], capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 0 and p.stdout.startswith(f"merged 3 runs from {theirs}"), p.stdout + p.stderr
+    rows = grid.read_csv(str(mine / "runs.csv"), grid.RUN_COLUMNS)
+    assert len(rows) == 6 and len(grid.read_csv(str(mine / "curves.csv"), grid.CURVE_COLUMNS)) == 12
+    md = grid.variants_table(rows, grid.comparisons(rows), grid.read_csv(str(mine / "weights.csv"), grid.WEIGHT_COLUMNS))
+    cal = next(l for l in md.splitlines() if "| calibrated |" in l).split("|")
+    assert cal[3].strip() == "16 ± 7 (2)" and cal[4].strip().startswith("+1 [") and cal[5].strip().startswith("+0 [")
+    assert cal[6].strip() == "0.500–0.700, 100 %" and cal[7].strip() == "0.900–0.900, 90 %"
+    assert "| calibrated |" not in grid.versus(rows, grid.comparisons(rows))  # the paper's table stays the paper's
+    again = subprocess.run([sys.executable, str(ROOT / "results" / "grid.py"), "--merge", str(theirs), "--out",
+                            str(mine), "--readme", ""], capture_output=True, text=True, cwd=tmp_path)
+    assert "merged 0 runs" in again.stdout and len(grid.read_csv(str(mine / "runs.csv"), grid.RUN_COLUMNS)) == 6
+
+
 def test_grid_report_writes_aggregate_json_and_the_readme_block(tmp_path):
     rows = [dict(_GOOD_RUN, env=t, critic=c, seed=str(s), eval_return=str(v + 100 * s + (2000 if c == "flow" else 0)))
             for t in ("Hopper", "Ant") for c in ("flow", "mse") for s in range(5) for v in [1000]]
@@ -3053,6 +3087,7 @@ BAD_CLI = [
     ("results/grid.py", ["--run", "Hopper", "flow", "nope", "1", "--out", "{tmp}"]),  # an unknown variant
     ("results/grid.py", ["--run", "Hopper", "flow", "cpu", "0", "--out", "{tmp}"]),
     ("results/grid.py", ["--list", "--report", "--out", "{tmp}"]),  # two modes at once
+    ("results/grid.py", ["--merge", "{tmp}/nope", "--out", "{tmp}"]),  # no runs.csv there
     ("results/grid.py", ["--steps", "16"]),  # a quick grid into the repository's results/ and runs/grid/
     ("results/grid.py", ["--extra", "--num-envs 2", "--out", "{tmp}"]),  # its runs still in runs/grid/
     ("results/grid.py", ["--extra", '--env "unclosed', "--out", "{tmp}", "--runs-dir", "{tmp}/runs"]),  # shlex's error

@@ -48,6 +48,10 @@ STEPS = 1_000_000  # env steps per run
 RUN_COLUMNS = ("env", "critic", "variant", "seed", "steps", "eval_return", "train_return", "wall_s", "sps",
                "commit", "cpu", "bf16", "clean", "resumed")  # commit, clean, resumed: the run's provenance
 CURVE_COLUMNS = ("env", "critic", "variant", "seed", "step", "eval_return")
+# the CoV weights' spread per run (flowcritic.py's summary "weights"): each statistic's mean over every
+# iteration (_all) and over the last 10 % of training (_last); flow runs logged after the statistics existed
+WEIGHT_STATS = ("p5", "p50", "p95", "min", "max", "off_5pct", "cov_p50", "cov_p95")  # flowcritic.WEIGHT_STATS
+WEIGHT_COLUMNS = ("env", "critic", "variant", "seed", *(f"{k}_{w}" for k in WEIGHT_STATS for w in ("all", "last")))
 # variant -> extra flowcritic.py flags; "cpu" is the preset itself.
 VARIANTS = {
     "cpu": [],
@@ -126,10 +130,12 @@ CHECKS = {
     "clean": _one_of(("True", "False", "unknown")), "resumed": _one_of(("True", "False", "unknown")),
 }
 CURVE_CHECKS = {**CHECKS, "eval_return": lambda v: _number(v, low=None)}  # an evaluation point has its value
+WEIGHT_CHECKS = {**CHECKS, **{c: lambda v: _number(v, low=None) for c in WEIGHT_COLUMNS[4:]}}
+CSV_FILES = (("runs.csv", RUN_COLUMNS), ("curves.csv", CURVE_COLUMNS), ("weights.csv", WEIGHT_COLUMNS))
 
 
 def read_csv(path, columns):
-    """The rows of runs.csv or curves.csv ([] if missing or empty), each checked before it counts: the
+    """The rows of runs.csv, curves.csv or weights.csv ([] if missing or empty), each checked before it counts: the
     header must be `columns` (appends write in that order), every cell must pass CHECKS, and no run may
     appear twice in runs.csv. A bad row ends the program with one line: file, line, column, why."""
     if not os.path.isfile(path) or os.path.getsize(path) == 0:
@@ -139,7 +145,7 @@ def read_csv(path, columns):
         reader = csv.DictReader(f)
         if reader.fieldnames != list(columns):
             sys.exit(f"error: {path} line 1: the header is not {','.join(columns)}")
-        checks = CHECKS if columns == RUN_COLUMNS else CURVE_CHECKS
+        checks = {RUN_COLUMNS: CHECKS, CURVE_COLUMNS: CURVE_CHECKS, WEIGHT_COLUMNS: WEIGHT_CHECKS}[tuple(columns)]
         for row in reader:
             where = f"{path} line {reader.line_num}"
             if None in row:  # DictReader puts the values beyond the header under None
@@ -216,8 +222,30 @@ def record(job, run_dir, out):
             return row
         append_csv(os.path.join(out, "curves.csv"), CURVE_COLUMNS,
                    [dict(env=env, critic=critic, variant=variant, seed=seed, step=st, eval_return=r) for st, r in s["eval_curve"]])
+        w = s.get("weights") or {}
+        if all(w.get(k, {}).get(x) is not None for k in WEIGHT_STATS for x in ("mean", "last_tenth")):
+            append_csv(os.path.join(out, "weights.csv"), WEIGHT_COLUMNS, [dict(
+                env=env, critic=critic, variant=variant, seed=seed, **{f"{k}_all": w[k]["mean"] for k in WEIGHT_STATS},
+                **{f"{k}_last": w[k]["last_tenth"] for k in WEIGHT_STATS})])
         append_csv(os.path.join(out, "runs.csv"), RUN_COLUMNS, [row])  # last: a row means the run is complete
     return row
+
+
+def merge(src, out):
+    """--merge: the runs of another results folder (e.g. a grid run on another machine) that out lacks, with
+    their curves and weights, appended under out's lock; both folders' rows are checked first."""
+    theirs = {name: read_csv(os.path.join(src, name), cols) for name, cols in CSV_FILES}
+    for name, cols in CSV_FILES:
+        read_csv(os.path.join(out, name), cols)
+    with open(os.path.join(out, ".append.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        have = {key(r) for r in read_csv(os.path.join(out, "runs.csv"), RUN_COLUMNS)}
+        new = [r for r in theirs["runs.csv"] if key(r) not in have]
+        keys = {key(r) for r in new}
+        for name, cols in CSV_FILES[1:]:
+            append_csv(os.path.join(out, name), cols, [r for r in theirs[name] if key(r) in keys])
+        append_csv(os.path.join(out, "runs.csv"), RUN_COLUMNS, new)  # last, as record()
+    say(f"merged {len(new)} runs from {src} into {out} ({len(theirs['runs.csv']) - len(new)} already there)")
 
 
 def run_dir_of(job, runs_dir):
@@ -431,9 +459,9 @@ def aggregate_json(rows, reps=REPS):
 
 def table(rows, tasks=TASKS, variant="cpu", critics=("flow", "mse", "avc", "cve", "qd"), tests=None):
     """Table III layout: mean ± sample std (ddof 1) of eval_return over seeds (n), the best mean per task in
-    bold; the labelled variants' FlowCritic in further columns; with tests (Table I's), FlowCritic - PPO last."""
+    bold; with tests (Table I's), FlowCritic - PPO last. The labelled variants: variants_table."""
     res = groups(rows)
-    arms = [(c, variant) for c in critics] + ([("flow", v) for v in labelled(rows)] if variant == "cpu" else [])
+    arms = [(c, variant) for c in critics]
     lines = ["| task | " + " | ".join(arm_name(*a) for a in arms) + " |" + (" FlowCritic − PPO |" if tests else ""),
              "|---" * (len(arms) + 1 + bool(tests)) + "|"]
     for t in tasks:
@@ -455,10 +483,9 @@ def table(rows, tasks=TASKS, variant="cpu", critics=("flow", "mse", "avc", "cve"
 
 
 def versus(rows, tests, tasks=TASKS):
-    """Per task, FlowCritic - each baseline (and each labelled variant - PPO and - FlowCritic): the mean
-    difference, its 95 % Welch interval, the Holm-adjusted p and the verdict it supports."""
+    """Per task, FlowCritic - each baseline: the mean difference, its 95 % Welch interval, the Holm-adjusted p
+    and the verdict it supports (the labelled variants' comparisons: variants_table)."""
     cols = [(("flow", "cpu"), (c, "cpu")) for c in BASELINES]
-    cols += [(("flow", v), y) for v in labelled(rows) for y in (("mse", "cpu"), ("flow", "cpu"))]
     lines = ["| task | " + " | ".join(f"{arm_name(*x) if x != ('flow', 'cpu') else ''} − {arm_name(*y)}".lstrip()
                                      for x, y in cols) + " |",
              "|---" * (len(cols) + 1) + "|"]
@@ -466,6 +493,36 @@ def versus(rows, tests, tasks=TASKS):
     for t in tasks:
         if (t, *cols[0][0]) in res:
             lines.append(f"| {t} | " + " | ".join(diff_cell(tests.get(("versus", t, x, y))) for x, y in cols) + " |")
+    return "\n".join(lines)
+
+
+def weight_cell(ws, part):
+    """The mean over seeds of the weights' 5th-95th percentile range and share > 5 % from 1 (part: all / last)."""
+    if not ws:
+        return "–"
+    m = lambda k: np.mean([float(w[f"{k}_{part}"]) for w in ws])
+    return f"{m('p5'):.3f}–{m('p95'):.3f}, {100 * m('off_5pct'):.0f} %"
+
+
+def variants_table(rows, tests, weights, tasks=TASKS):
+    """Per task, FlowCritic at the cpu preset and each labelled variant: mean ± std (n), the difference to PPO
+    and to FlowCritic (as versus), and how much the CoV weights varied (weights.csv: the seeds' mean 5th-95th
+    percentile of the batch's weights and share more than 5 % from 1, over the run / its last 10 %)."""
+    res, wts = groups(rows), {}
+    for w in weights:
+        wts.setdefault((w["env"], w["critic"], w["variant"]), []).append(w)
+    lines = ["| task | FlowCritic | return | − PPO | − FlowCritic | weights p5–p95, > 5 % off: run | last 10 % |",
+             "|---" * 7 + "|"]
+    for t in [t for t in tasks if any((t, "flow", v) in res for v in labelled(rows))]:
+        for v in ("cpu", *labelled(rows)):
+            if (t, "flow", v) not in res:
+                continue
+            x, ws = res[(t, "flow", v)], wts.get((t, "flow", v))
+            cell = f"{np.mean(x):.0f} ± {np.std(x, ddof=1):.0f} ({len(x)})" if len(x) > 1 else f"{x[0]:.0f} (1)"
+            vs = [diff_cell(tests.get(("versus", t, ("flow", v), y))) for y in (("mse", "cpu"), ("flow", "cpu"))]
+            vs[1] = "–" if v == "cpu" else vs[1]
+            lines.append(f"| {t} | {'paper' if v == 'cpu' else v} | {cell} | {vs[0]} | {vs[1]} | "
+                         f"{weight_cell(ws, 'all')} | {weight_cell(ws, 'last')} |")
     return "\n".join(lines)
 
 
@@ -596,6 +653,10 @@ def report(out, readme, fewer_runs=False):
           f"({len(tests)} tests), wins / loses if < 0.05:\n\n" + versus(rows, tests))
     if any(r["variant"] == "table1" for r in rows):
         md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
+    if labelled(rows):
+        md += ("\n\nLabelled variants, not the paper's ([distribution.md](results/distribution.md#a-calibrated-variant-not-in-"
+               "the-paper)), with the CoV weights' spread (a run's mean over iterations, then over seeds):\n\n"
+               + variants_table(rows, tests, read_csv(os.path.join(out, "weights.csv"), WEIGHT_COLUMNS)))
     md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
            "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
     text = None
@@ -639,6 +700,7 @@ def main():
     p.add_argument("--seeds", type=int, default=5, help="seeds of flow and mse (the baselines get min(3, this))")
     p.add_argument("--only", nargs="+", default=list(PARTS), choices=PARTS, help="parts of the grid to run")
     p.add_argument("--extra", default="", help="extra flowcritic.py flags for new runs (e.g. for a quick test)")
+    p.add_argument("--merge", metavar="DIR", help="append the runs of another results folder that --out lacks, then report")
     p.add_argument("--list", action="store_true", help="print one self-contained command per pending run, run nothing")
     p.add_argument("--run", nargs=4, metavar=("ENV", "CRITIC", "VARIANT", "SEED"),
                    help="run (or resume) this one run and append its row (what --list prints)")
@@ -647,8 +709,8 @@ def main():
     p.add_argument("--fewer-runs", action="store_true",
                    help="rewrite the README table even if it then reports fewer runs than it does now")
     a = p.parse_args()
-    if sum(map(bool, (a.report, a.list, a.run, a.random_returns))) > 1:
-        sys.exit("error: --report, --list, --run and --random-returns are different modes: give one")
+    if sum(map(bool, (a.report, a.list, a.run, a.random_returns, a.merge))) > 1:
+        sys.exit("error: --report, --list, --run, --merge and --random-returns are different modes: give one")
     if a.random_returns:
         return say(json.dumps(random_returns(a.tasks)))
     try:
@@ -668,8 +730,13 @@ def main():
                  f"give them their own --out and --runs-dir")
     if not os.path.isdir(a.out) or not os.access(a.out, os.W_OK):
         sys.exit(f"error: --out {a.out} is not a writable folder")
-    for name, columns in (("runs.csv", RUN_COLUMNS), ("curves.csv", CURVE_COLUMNS)):
+    for name, columns in CSV_FILES:
         read_csv(os.path.join(a.out, name), columns)  # a bad row is refused before the lock or any run
+    if a.merge:
+        if not os.path.isfile(os.path.join(a.merge, "runs.csv")):
+            sys.exit(f"error: --merge {a.merge} has no runs.csv")
+        merge(a.merge, a.out)
+        return report(a.out, a.readme, a.fewer_runs)
     if a.run:
         env, critic, variant, seed = a.run
         if env not in TASKS or critic not in NAMES or variant not in VARIANTS or not seed.isdigit() or int(seed) < 1:
