@@ -822,6 +822,28 @@ def test_every_critic_starts_from_the_same_actor_whatever_bf16_auto_measures(tmp
         assert all(torch.equal(actor[k], ref[k]) for k in ref), key
 
 
+def test_two_go2_runs_of_one_command_and_seed_give_the_same_checkpoint(tmp_path):
+    # randomisation draws, clutter layout, history, mirror augmentation: one generator per task, seeded
+    kw = dict(env="Go2Clutter", num_envs=8, num_steps=16, total_timesteps=256, env_kwargs='{"history": 3}',
+              mirror_augment=True)
+    for name in ("a", "b"):
+        fc.train(tiny_args(tmp_path / name, **kw), quiet=True)
+    a, b = (torch.load(tmp_path / n / "checkpoint.pt", weights_only=False) for n in ("a", "b"))
+
+    def same(x, y, where):
+        if isinstance(x, dict):
+            assert x.keys() == y.keys(), where
+            return all(same(x[k], y[k], f"{where}/{k}") for k in x)
+        if isinstance(x, (list, tuple)):
+            return len(x) == len(y) and all(same(u, v, f"{where}[{i}]") for i, (u, v) in enumerate(zip(x, y)))
+        assert torch.equal(x, y) if torch.is_tensor(x) else x == y, where
+        return True
+
+    for part in ("actor", "critic", "obs_norm", "cobs_norm", "actor_opt", "critic_opt", "reward_scaler", "torch_rng",
+                 "history", "env_curriculum"):
+        same(a[part], b[part], part)
+
+
 def test_a_resume_that_changes_the_length_re_bases_the_annealed_learning_rate(tmp_path):
     lr = lambda: torch.load(tmp_path / "checkpoint.pt", weights_only=True)["actor_opt"]["param_groups"][0]["lr"]
     fc.train(tiny_args(tmp_path, anneal_lr=True, learning_rate=1e-3, total_timesteps=256), quiet=True)
@@ -2547,13 +2569,13 @@ def test_grid_output_into_a_closed_pipe_leaves_the_driver_supervising(monkeypatc
 def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_and_the_fifth_last():
     jobs = grid.grid(grid.TASKS, range(1, 6), range(1, 4))
     assert len(jobs) == len(set(jobs))
-    kinds = [("main" if c in ("flow", "mse") and v == "cpu" else "base" if c in ("avc", "cve", "qd") else
-              "variant" if v in grid.SWEEP + grid.VARIANT_GRID else "other") for _, c, v, _ in jobs]
+    kinds = [("main" if c in ("flow", "mse") and v == "cpu" and s <= 5 else "base" if c in ("avc", "cve", "qd") else
+              "variant" if v in grid.SWEEP + grid.VARIANT_GRID or s == 6 else "other") for _, c, v, s in jobs]
     assert [k for k in kinds if k in ("main", "base")] == ["main"] * 50 + ["base"] * 45
     base = [t for (t, c, _, _), k in zip(jobs, kinds) if k == "base"]
     assert set(base[:36]) == set(grid.TASKS[:4]) and set(base[36:]) == {grid.TASKS[4]}
     after_main = max(i for i, k in enumerate(kinds) if k == "main") + 1
-    n_var = 3 * len(grid.SWEEP) + 25 * len(grid.VARIANT_GRID) - 3  # the sweep's calibrated seeds run once
+    n_var = 3 * len(grid.SWEEP) + 5 + 25 * len(grid.VARIANT_GRID) - 3  # the sweep's calibrated seeds run once
     assert kinds[after_main + 36:] == ["other"] * (len(jobs) - after_main - 45 - n_var) + ["base"] * 9 + ["variant"] * n_var
     sweep = grid.grid(grid.TASKS, range(1, 6), range(1, 4), ("sweep", "variants"))
     assert sweep[:9] == [(grid.ABLATION_TASK, "flow", v, s) for s in (1, 2, 3) for v in grid.SWEEP]  # the sweep first

@@ -72,7 +72,7 @@ ABLATIONS = ("no_vclip", "no_truncation", "no_cov_weight")
 NAMES = {"flow": "FlowCritic", "mse": "PPO", "avc": "PPO_AVC", "cve": "PPO_CVE", "qd": "PPO_QD"}
 
 
-PARTS = ("main", "baselines", "ablations", "table1", "sweep", "variants")
+PARTS = ("main", "baselines", "ablations", "table1", "sweep", "weights", "variants")
 
 
 def grid(tasks, seeds_main, seeds_base, parts=PARTS):
@@ -81,7 +81,7 @@ def grid(tasks, seeds_main, seeds_base, parts=PARTS):
     (it is what says why FlowCritic loses there), and that the baselines reach 3 seeds on four tasks
     first (the issue's bar), then the ablations and the Table I contrast, then the baselines on the fifth
     task (Humanoid, the slowest: 9 runs that would hold back the rest for ~4 hours), then the weighting
-    sweep and the labelled variants' rows."""
+    sweep, a sixth FlowCritic seed per task (its weights' spread) and the labelled variants' rows."""
     abl = lambda seeds: [(ABLATION_TASK, "flow", v, s) for s in seeds for v in ABLATIONS if ABLATION_TASK in tasks]
     main = lambda seeds: [(t, c, "cpu", s) for s in seeds for t in tasks for c in ("flow", "mse")]
     first = [j for j in main(seeds_main[:1]) if j[0] == ABLATION_TASK]
@@ -94,6 +94,8 @@ def grid(tasks, seeds_main, seeds_base, parts=PARTS):
         ("table1", [(t, c, "table1", s) for s in seeds_base for t in tasks[:2] for c in ("flow", "mse")]),
         ("baselines", base(tasks[4:])),
         ("sweep", [(ABLATION_TASK, "flow", v, s) for s in seeds_base for v in SWEEP if ABLATION_TASK in tasks]),
+        # the paper's FlowCritic once more per task, now that runs log how much its weights vary (a sixth seed)
+        ("weights", [(t, "flow", "cpu", len(seeds_main) + 1) for t in tasks]),
         ("variants", [(t, "flow", v, s) for v in VARIANT_GRID for s in seeds_main for t in tasks]),
     ]
     jobs = [j for p, part in order if p in parts for j in part]
