@@ -151,8 +151,9 @@ class Args:
     policy.pt (actor mean and observation normaliser); optimisers and step count start fresh. Where this run's
     policy observation holds more history frames than the source's, the new frames' weights start at zero"""
     critic_warmup: int = 0
-    """iterations at the start of a run in which only the critic learns (the actor stays as it is): a fresh critic
-    under a trained policy (--init-from a policy.pt, or a critic of another shape) first learns that policy's values"""
+    """iterations at the start of a run in which only the critic learns (the actor and its observation normaliser stay
+    as they are): a fresh critic under a trained policy (--init-from a policy.pt, or a critic of another shape) first
+    learns that policy's values"""
     resume: Optional[str] = None
     """checkpoint to continue from, in its own folder; run-time flags (--total-timesteps, --threads, --run-dir, ...) may change"""
     run_dir: Optional[str] = None
@@ -758,7 +759,6 @@ def train(args, quiet=False):
     dp = run.dp  # torchrun: this process's share of the envs; one process: all of them
     device, N, T = run.device, args.num_envs // dp.world, args.num_steps
     batch_size, num_iterations = N * T, run.num_iterations
-    minibatch_size = batch_size // args.num_minibatches
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
 
@@ -860,7 +860,8 @@ def train(args, quiet=False):
             check_finite(iteration, losses["value_loss"], losses["policy_loss"], actor, critic)
             # The normalisers move only between iterations: rollout, values and update see the same stats.
             if args.norm_obs:
-                obs_norm.update(dp.cat(obs_buf, 1))
+                if iteration > args.critic_warmup:  # a warm-up holds the policy whole: its actor and normaliser
+                    obs_norm.update(dp.cat(obs_buf, 1))
                 cobs_norm.update(dp.cat(cobs_buf, 1))
 
             # -- 6. evaluation, logging, checkpoints
@@ -1138,7 +1139,7 @@ class Runner:
             note = f"\ninitialised from {a.init_from}: actor and observation normaliser" + (
                 ", critic, reward scale" if same else "; the critic starts fresh (the source has none of this kind and shape)")
         if a.critic_warmup:
-            note += f"\ncritic warm-up: the actor stays fixed for the first {a.critic_warmup} iterations"
+            note += f"\ncritic warm-up: the actor and its normaliser stay fixed for the first {a.critic_warmup} iterations"
         if ckpt is not None:
             try:
                 for name in ("actor", "critic", "obs_norm", "cobs_norm", "actor_opt", "critic_opt"):

@@ -708,6 +708,8 @@ def test_critic_warmup_keeps_the_actor_while_the_critic_learns(tmp_path):
         ck[name] = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)
     same = lambda a, b, part: all(torch.equal(a[part][k], b[part][k]) for k in a[part])
     assert same(ck["w1"], ck["w2"], "actor")  # frozen through both iterations: still the initial actor
+    assert same(ck["w1"], ck["w2"], "obs_norm") and not same(ck["w2"], ck["w0"], "obs_norm")  # and its normaliser
+    assert not same(ck["w1"], ck["w2"], "cobs_norm")  # the critic's normaliser learns with it
     assert not same(ck["w2"], ck["w0"], "actor")  # without warm-up the same run moves it
     assert not same(ck["w1"], ck["w2"], "critic")  # the critic learned in the second iteration
 
@@ -1269,6 +1271,25 @@ def test_torchrun_trains_logs_and_checkpoints_once_and_resumes(tmp_path):
     assert s["global_step"] == 1024 and s["resumed"] and [x for x, _ in s["eval_curve"]] == [0, 256, 512, 768, 1024]
     p = subprocess.run(launch + tiny_cli(num_envs=3) + ["--run-dir", str(tmp_path / "odd")], capture_output=True, text=True)
     assert p.returncode != 0 and "--num-envs 3 over 2 torchrun processes" in p.stderr and not (tmp_path / "odd").exists()
+
+
+def test_a_signal_to_torchrun_stops_every_rank_with_one_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(ROOT / "flowcritic.py"), *tiny_cli(env="HalfCheetah", total_timesteps=10_000_000), "--run-dir", str(run)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+                         start_new_session=True)
+    lines, deadline = [], time.time() + 120
+    while time.time() < deadline:
+        lines.append(p.stdout.readline())
+        if lines[-1].startswith("iter 3/"):
+            break
+    p.send_signal(signal.SIGTERM)  # as a scheduler stops a job: to the launcher, which passes it on
+    out = "".join(lines) + p.communicate(timeout=120)[0]
+    assert out.count("stopped by SIGTERM") == 1, out[-3000:]
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ckpt["iteration"] >= 3 and not (run / "summary.json").exists()  # stopped: not finished
+    assert subprocess.run(["pgrep", "-f", str(run)], capture_output=True).stdout == b""  # no rank left behind
 
 
 # ---------------------------------------------------------------- evaluation protocol
@@ -2218,6 +2239,28 @@ def test_deploy_stairs_fall_height_is_measured_from_the_lowest_tread_under_the_h
         mujoco.mj_forward(model, data)
         heights.append((step_under(x, 0.0), go2_deploy.height_on_stairs(robot, data, step_under, 0.15)))
     np.testing.assert_allclose(heights, [(6, 1.0 - 5 * 0.15), (6, 1.0 - 5 * 0.15), (6, 1.0 - 6 * 0.15), (0, 1.0)])
+
+
+@pytest.mark.parametrize("name", ["policy", "policy_stairs"])
+def test_shipped_checkpoints_hold_the_shipped_policies(name):
+    ckpt = fc.load_checkpoint(str(ROOT / "assets" / "go2" / (name.replace("policy", "checkpoint") + ".pt")))
+    policy, meta = fc.load_policy(str(ROOT / "assets" / "go2" / f"{name}.pt"))
+    sd = policy.state_dict()
+    for k, v in ckpt["actor"].items():
+        if k.startswith("mean."):
+            assert torch.equal(v, sd["actor_mean." + k[5:]]), k
+    assert all(torch.equal(ckpt["obs_norm"][k], sd["obs_norm." + k]) for k in ("mean", "var", "count"))
+    assert ckpt["args"]["env"] == meta["env"] and ckpt["critic"] and ckpt["critic_opt"]["state"]  # a trained critic
+
+
+def test_a_shipped_checkpoint_continues_its_chain_into_a_new_folder(tmp_path):
+    assets = _files(ROOT / "assets" / "go2")
+    ckpt = str(ROOT / "assets" / "go2" / "checkpoint.pt")
+    step = torch.load(ckpt, weights_only=False)["global_step"]
+    s = fc.train(fc.parse_args(["--resume", ckpt, "--total-timesteps", str(step + 512 * 16), "--run-dir",
+                                str(tmp_path / "run"), "--eval-every", "0"]), quiet=True)
+    assert s["global_step"] == step + 512 * 16 and s["resumed"]
+    assert (tmp_path / "run" / "policy.pt").is_file() and _files(ROOT / "assets" / "go2") == assets
 
 
 @pytest.mark.parametrize("name", ["policy", "policy_stairs"])

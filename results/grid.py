@@ -433,7 +433,8 @@ def aggregate(rows, reps=REPS, seed=0):
     res, out = groups(rows), {}
     arms = [(c, "cpu") for c in ("flow", *BASELINES[1:])] + [("flow", v) for v in labelled(rows)]
     for critic, variant in arms:
-        tasks = [t for t in TASKS if res.get((t, critic, variant)) and res.get((t, "mse", "cpu"))]
+        # >= 2 seeds a side: one run has no spread for the bootstrap to resample (a variant's first seeds)
+        tasks = [t for t in TASKS if len(res.get((t, critic, variant), ())) >= 2 and len(res.get((t, "mse", "cpu"), ())) >= 2]
         if not tasks:
             continue
         rng = np.random.default_rng(seed)
@@ -513,7 +514,7 @@ def variants_table(rows, tests, weights, tasks=TASKS):
     res, wts = groups(rows), {}
     for w in weights:
         wts.setdefault((w["env"], w["critic"], w["variant"]), []).append(w)
-    lines = ["| task | FlowCritic | return | − PPO | − FlowCritic | weights p5–p95, > 5 % off: run | last 10 % |",
+    lines = ["| task | variant | return | − PPO | − FlowCritic | weights: run | last 10 % |",
              "|---" * 7 + "|"]
     for t in [t for t in tasks if any((t, "flow", v) in res for v in labelled(rows))]:
         for v in ("cpu", *labelled(rows)):
@@ -540,10 +541,11 @@ def modes(rows):
     """The share of runs in each mode of the bimodal tasks (MODES' thresholds), per cpu-preset critic."""
     res = groups(rows)
     arms = [(c, "cpu") for c in NAMES] + [("flow", v) for v in labelled(rows)]
-    arms = [a for a in arms if any((t, *a) in res for t in MODES)]
+    arms = [a for a in arms if any(len(res.get((t, *a), ())) >= 2 for t in MODES)]
     lines = ["| upper mode | " + " | ".join(arm_name(*a) for a in arms) + " |", "|---" * (len(arms) + 1) + "|"]
     for t, (thr, up, down) in MODES.items():
-        cells = [f"{sum(x > thr for x in res[(t, *a)])}/{len(res[(t, *a)])}" if (t, *a) in res else "–" for a in arms]
+        cells = [f"{sum(x > thr for x in res[(t, *a)])}/{len(res[(t, *a)])}" if len(res.get((t, *a), ())) >= 2 else "–"
+                 for a in arms]
         lines.append(f"| {t} {up} (> {thr:,}) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -657,7 +659,7 @@ def report(out, readme, fewer_runs=False):
         md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
     if labelled(rows):
         md += ("\n\nLabelled variants, not the paper's ([distribution.md](results/distribution.md#a-calibrated-variant-not-in-"
-               "the-paper)), with the CoV weights' spread (a run's mean over iterations, then over seeds):\n\n"
+               "the-paper)); weights: the batch's 5th–95th percentile and share > 5 % from 1, mean over iterations and seeds:\n\n"
                + variants_table(rows, tests, read_csv(os.path.join(out, "weights.csv"), WEIGHT_COLUMNS)))
     md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
            "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
