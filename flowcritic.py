@@ -629,6 +629,10 @@ class DataParallel:
 
     def __init__(self, cuda=False, environ=os.environ):
         self.world, self.rank = int(environ.get("WORLD_SIZE", 1)), int(environ.get("RANK", 0))
+        self.device = torch.device("cpu")
+        if cuda:  # one GPU per rank (NCCL: untested here, no GPU on the machines this was written on)
+            self.device = torch.device("cuda", int(environ.get("LOCAL_RANK", 0)))
+            torch.cuda.set_device(self.device)
         if self.world > 1 and not torch.distributed.is_initialized():
             torch.distributed.init_process_group("nccl" if cuda else "gloo")
 
@@ -668,7 +672,7 @@ class DataParallel:
             g.copy_(part.view_as(g))
 
     def any(self, flag):
-        return bool(self.sum(torch.tensor(float(bool(flag)))) > 0) if self.world > 1 else bool(flag)
+        return bool(self.sum(torch.tensor(float(bool(flag)), device=self.device)) > 0) if self.world > 1 else bool(flag)
 
     def broadcast(self, obj):
         """rank 0's obj on every rank (a barrier too: no rank goes on before all have arrived)."""
@@ -755,6 +759,7 @@ def train(args, quiet=False):
     is the Runner at the bottom of the file; the loop calls it at the start and the end of each iteration."""
     run = Runner(args, quiet)
     if run.finished:
+        run.dp.close()
         return run.summary
     dp = run.dp  # torchrun: this process's share of the envs; one process: all of them
     device, N, T = run.device, args.num_envs // dp.world, args.num_steps
@@ -772,7 +777,8 @@ def train(args, quiet=False):
               for i, m in enumerate(env.mirror_maps())] if args.mirror_coef or args.mirror_augment else None
     bf16, bf16_speedup = args.bf16 == "on", None
     if args.critic == "flow" and args.bf16 == "auto":
-        bf16, bf16_speedup = dp.broadcast((True, None) if device.type == "cuda" else bf16_is_faster(args.critic_hidden, cobs_dim))
+        bf16, bf16_speedup = dp.broadcast((True, None) if device.type == "cuda" else  # timed on rank 0 alone
+                                          None if dp.rank else bf16_is_faster(args.critic_hidden, cobs_dim))
 
     actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_std).to(device)
     critic = make_critic(cobs_dim, args).to(device)
@@ -1025,6 +1031,10 @@ def check_writable(folder, flag):
         raise ValueError(f"{flag}: cannot write to {folder} ({probe} is not a writable folder)") from None
 
 
+class OtherRankFailed(Exception):
+    """torchrun: rank 0 could not start (its own error line says why); the other ranks stop with it, quietly."""
+
+
 class Diverged(RuntimeError):
     pass
 
@@ -1090,11 +1100,11 @@ class Runner:
         check_args(args)
         self.dp = DataParallel(args.cuda and torch.cuda.is_available())  # torchrun: rank 0 alone writes and prints
         self.args, self.quiet = args, quiet or self.dp.rank > 0
-        self.launcher = "python" if self.dp.world == 1 else f"torchrun --nproc_per_node {self.dp.world}"
+        self.launcher = "python" if self.dp.world == 1 else f"torchrun --standalone --nproc_per_node {self.dp.world}"
         if args.threads:
             torch.set_num_threads(args.threads)
             envs.MujocoVecEnv.num_threads = args.threads  # MuJoCo's batch threads too
-        self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+        self.device = self.dp.device
         self.ckpt = load_checkpoint(args.resume) if args.resume is not None else None
         self.run_dir = self.dp.broadcast(run_folder(args)[0])  # its name has rank 0's clock
         self.ckpt_path = os.path.join(self.run_dir, "checkpoint.pt")
@@ -1106,7 +1116,7 @@ class Runner:
             os.path.isfile(os.path.join(self.run_dir, f)) for f in RUN_FILES)
         if self.finished:  # nothing runs, so nothing is rewritten
             path = os.path.join(self.run_dir, "summary.json")
-            if not quiet:
+            if not self.quiet:
                 print(f"nothing to do: the run is at step {self.ckpt['global_step']} and --total-timesteps is "
                       f"{args.total_timesteps}")
             self.summary = json.load(open(path)) if os.path.isfile(path) else {"global_step": self.ckpt["global_step"]}
@@ -1126,7 +1136,7 @@ class Runner:
         if a.init_from is not None and ckpt is None:
             src = load_init(a.init_from)
             init_actor(src, actor, obs_norm)
-            if src["env"] not in (None, a.env):  # the widths fit, the task is another (e.g. HalfCheetah -> Walker2d)
+            if src["env"] not in (None, a.env) and not self.dp.rank:  # the widths fit, the task is another
                 print(f"warning: --init-from {a.init_from} was trained on {src['env']}, this run is {a.env}",
                       file=sys.stderr, flush=True)
             shapes = lambda sd: {k: v.shape for k, v in sd.items()}
@@ -1138,7 +1148,7 @@ class Runner:
                 state["scaler"].stats.load_state_dict(src["reward_stats"])
             note = f"\ninitialised from {a.init_from}: actor and observation normaliser" + (
                 ", critic, reward scale" if same else "; the critic starts fresh (the source has none of this kind and shape)")
-        if a.critic_warmup:
+        if a.critic_warmup > (ckpt["iteration"] if ckpt is not None else 0):
             note += f"\ncritic warm-up: the actor and its normaliser stay fixed for the first {a.critic_warmup} iterations"
         if ckpt is not None:
             try:
@@ -1159,9 +1169,29 @@ class Runner:
             self.weight_history = [tuple(h) for h in ckpt.get("weight_history", [])]  # older checkpoints: none
             env.load_curriculum_state(ckpt.get("env_curriculum", {}))  # e.g. Go2Stairs' terrain levels
 
-        if self.dp.rank:  # the other ranks write nothing
+        failed = None
+        if not self.dp.rank:  # rank 0 alone writes; the others go on only once it holds the folder and the log
+            try:
+                self.open_log()
+            except (ValueError, OSError) as e:
+                failed = e
+        if self.dp.broadcast(failed is not None):
+            raise failed if failed is not None else OtherRankFailed()
+        if self.dp.rank:
             self.writer = self.lock = types.SimpleNamespace(add_scalar=lambda *a: None, close=lambda: None)
             return self.global_step, self.iteration
+        if not self.quiet:
+            sampling = "" if a.critic != "flow" else f", sampling in {'bf16' if bf16[0] else 'fp32'}" + (
+                f" (bf16 {bf16[1]:.2f}x fp32 here)" if bf16[1] else "")
+            print(f"{a.env}, critic {a.critic}, preset {a.preset}, seed {a.seed}, {self.device}{sampling}: "
+                  f"{self.num_iterations - self.iteration} iterations of {a.num_envs}x{a.num_steps} to step "
+                  f"{self.num_iterations * self.batch_size}\nrun folder: {self.run_dir}   stop with Ctrl-C, resume with: "
+                  f"{self.launcher} flowcritic.py --resume {self.ckpt_path}" + note, flush=True)
+        return self.global_step, self.iteration
+
+    def open_log(self):
+        """The run folder, its lock and TensorBoard (and wandb): rank 0's, before the first iteration."""
+        a = self.args
         os.makedirs(self.run_dir, exist_ok=True)
         self.lock = open(os.path.join(self.run_dir, ".lock"), "a")  # one process per run folder; the OS frees it
         try:  # when the process ends, however it ends
@@ -1177,14 +1207,6 @@ class Runner:
 
             wandb.init(project=a.wandb_project, config=vars(a), name=os.path.basename(os.path.normpath(self.run_dir)),
                        sync_tensorboard=True)
-        if not self.quiet:
-            sampling = "" if a.critic != "flow" else f", sampling in {'bf16' if bf16[0] else 'fp32'}" + (
-                f" (bf16 {bf16[1]:.2f}x fp32 here)" if bf16[1] else "")
-            print(f"{a.env}, critic {a.critic}, preset {a.preset}, seed {a.seed}, {self.device}{sampling}: "
-                  f"{self.num_iterations - self.iteration} iterations of {a.num_envs}x{a.num_steps} to step "
-                  f"{self.num_iterations * self.batch_size}\nrun folder: {self.run_dir}   stop with Ctrl-C, resume with: "
-                  f"{self.launcher} flowcritic.py --resume {self.ckpt_path}" + note, flush=True)
-        return self.global_step, self.iteration
 
     def __enter__(self):
         def on_signal(signum, frame):  # Ctrl-C / SIGTERM (a scheduler's stop): end the iteration, checkpoint, exit
@@ -1414,6 +1436,10 @@ def check_args(args):
                              f"move that folder away or choose another --run-dir")
         raise ValueError(f"{run_dir} already holds a run; continue it with --resume {os.path.join(run_dir, 'checkpoint.pt')} "
                          f"or choose another --run-dir")
+    assets = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+    if own and os.path.commonpath([os.path.abspath(run_dir), assets]) == assets:
+        raise ValueError(f"--resume {args.resume}: a shipped checkpoint continues in a folder of its own, never in "
+                         f"assets/: give --run-dir (e.g. --run-dir runs/go2c_next)")
     latest = os.path.join(run_dir, "checkpoint.pt")
     if own and os.path.isfile(latest) and not os.path.samefile(latest, args.resume):
         raise ValueError(f"--resume {args.resume}: continuing it in its folder would overwrite that folder's "
@@ -1485,10 +1511,19 @@ def parse_args(argv):
 
 
 def main():
+    rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
     try:
         summary = train(parse_args(sys.argv[1:]))
+    except OtherRankFailed:
+        sys.exit(1)
     except (ValueError, Diverged, OSError) as e:  # bad input (before any work), a diverged run, a full disk: one line
+        if rank and not isinstance(e, OSError):
+            sys.exit(1)  # torchrun: every rank has the same input and the same networks; rank 0 says it
         sys.exit(f"error: {e}")
+    except RuntimeError as e:
+        if world == 1:
+            raise
+        sys.exit(f"error: rank {rank}: a collective failed: another rank stopped ({str(e).splitlines()[0][:150]})")
     if int(os.environ.get("RANK", 0)) == 0:  # torchrun: one summary line
         print(json.dumps(summary))
     if "stopped_by" in summary:

@@ -186,10 +186,14 @@ class OnnxPolicy:
     """An ONNX policy in onnxruntime, called as the TorchScript one is: a tensor [B, obs_dim] in, one out."""
 
     def __init__(self, path):
-        import onnxruntime
-
         try:
-            self.session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
+            import onnxruntime
+        except ImportError:
+            raise DeployError(f"--policy {path} is ONNX, which needs onnxruntime (pip install -r requirements.txt)")
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = options.inter_op_num_threads = 1  # as torch's 1 thread (run())
+        try:
+            self.session = onnxruntime.InferenceSession(path, options, providers=["CPUExecutionProvider"])
         except Exception as e:
             raise DeployError(f"cannot load policy {path}: not an ONNX model ({str(e).splitlines()[0][:200]})")
         self.input = self.session.get_inputs()[0].name
@@ -833,6 +837,8 @@ class EagerPolicy(torch.nn.Module):
 def export_onnx(src, dst):
     """--export-onnx: --policy as ONNX (opset 18, dynamic batch), its metadata.json in the model's metadata;
     refused if the rebuilt module does not reproduce the TorchScript one's actions, or if dst exists."""
+    if not str(dst).endswith(".onnx"):
+        raise DeployError(f"--export-onnx {dst}: name it *.onnx (--policy tells the formats apart by that)")
     if os.path.exists(dst):
         raise DeployError(f"--export-onnx {dst} exists; it is not overwritten")
     if str(src).endswith(".onnx"):

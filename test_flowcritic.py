@@ -1270,7 +1270,14 @@ def test_torchrun_trains_logs_and_checkpoints_once_and_resumes(tmp_path):
     s = json.loads((run / "summary.json").read_text())
     assert s["global_step"] == 1024 and s["resumed"] and [x for x, _ in s["eval_curve"]] == [0, 256, 512, 768, 1024]
     p = subprocess.run(launch + tiny_cli(num_envs=3) + ["--run-dir", str(tmp_path / "odd")], capture_output=True, text=True)
-    assert p.returncode != 0 and "--num-envs 3 over 2 torchrun processes" in p.stderr and not (tmp_path / "odd").exists()
+    assert p.returncode != 0 and p.stderr.count("--num-envs 3 over 2 torchrun processes") == 1  # said once, by rank 0
+    assert not (tmp_path / "odd").exists()
+    with open(run / ".lock", "a") as held:  # another process holds the folder: rank 0 alone finds out
+        fcntl.flock(held, fcntl.LOCK_EX)
+        p = subprocess.run(launch + ["--resume", str(run / "checkpoint.pt"), "--total-timesteps", "2048"],
+                           capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert p.returncode != 0 and p.stderr.count("is in use by another running flowcritic.py") == 1, p.stderr[-3000:]
+    assert "Traceback" not in p.stderr.split("elastic/multiprocessing/api.py")[0]  # the ranks' own: no traceback
 
 
 def test_a_signal_to_torchrun_stops_every_rank_with_one_checkpoint(tmp_path):
@@ -2580,6 +2587,15 @@ def test_grid_lists_pending_runs_as_commands_that_run_at_once_and_append_under_a
     assert len(grid.read_csv(str(tmp_path / "out" / "runs.csv"), grid.RUN_COLUMNS)) == 2
 
 
+def test_grid_run_that_fails_exits_non_zero_for_the_scheduler(tmp_path):
+    (tmp_path / "out").mkdir()
+    p = subprocess.run([sys.executable, str(ROOT / "results" / "grid.py"), "--run", "Hopper", "mse", "cpu", "1", "--out",
+                        str(tmp_path / "out"), "--runs-dir", str(tmp_path / "runs"), "--steps", "256", "--extra",
+                        "--no-such-flag 1"], capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0 and "FAILED Hopper mse cpu 1" in p.stdout and "1 of 1 runs failed" in p.stderr, p.stdout + p.stderr
+    assert not (tmp_path / "out" / "runs.csv").exists()
+
+
 def test_grid_driver_stopped_by_a_signal_keeps_its_runs_and_starts_nothing(tmp_path):
     cmd = [sys.executable, str(ROOT / "results" / "grid.py"), "--out", str(tmp_path / "out"), "--runs-dir",
            str(tmp_path / "runs"), "--readme", "", "--only", "main", "--tasks", "Hopper", "--seeds", "2",
@@ -2725,8 +2741,10 @@ def test_grid_records_the_weights_spread_merges_another_folder_and_tables_the_va
     weights = grid.read_csv(str(theirs / "weights.csv"), grid.WEIGHT_COLUMNS)
     assert len(weights) == 3 and float(weights[0]["p5_all"]) == 0.5 and float(weights[0]["cov_p95_last"]) == 0.9
     assert len(grid.read_csv(str(mine / "weights.csv"), grid.WEIGHT_COLUMNS)) == 1  # PPO has no weights
-    p = subprocess.run([sys.executable, str(ROOT / "results" / "grid.py"), "--merge", str(theirs), "--out", str(mine),
-                        "--readme", ""], capture_output=True, text=True, cwd=tmp_path)
+    merge = [sys.executable, str(ROOT / "results" / "grid.py"), "--merge", str(theirs), "--out", str(mine), "--readme", ""]
+    p = subprocess.run(merge, capture_output=True, text=True, cwd=tmp_path)  # runs of 256 steps, the grid's 1M
+    assert p.returncode != 0 and "has 256 steps, this grid's runs 1,000,000" in p.stderr and len(p.stderr.splitlines()) == 1
+    p = subprocess.run(merge + ["--steps", "256"], capture_output=True, text=True, cwd=tmp_path)
     assert p.returncode == 0 and p.stdout.startswith(f"merged 3 runs from {theirs}"), p.stdout + p.stderr
     rows = grid.read_csv(str(mine / "runs.csv"), grid.RUN_COLUMNS)
     assert len(rows) == 6 and len(grid.read_csv(str(mine / "curves.csv"), grid.CURVE_COLUMNS)) == 12
@@ -2735,8 +2753,7 @@ def test_grid_records_the_weights_spread_merges_another_folder_and_tables_the_va
     assert cal[3].strip() == "16 ± 7 (2)" and cal[4].strip().startswith("+1 [") and cal[5].strip().startswith("+0 [")
     assert cal[6].strip() == "0.500–0.700, 100 %" and cal[7].strip() == "0.900–0.900, 90 %"
     assert "| calibrated |" not in grid.versus(rows, grid.comparisons(rows))  # the paper's table stays the paper's
-    again = subprocess.run([sys.executable, str(ROOT / "results" / "grid.py"), "--merge", str(theirs), "--out",
-                            str(mine), "--readme", ""], capture_output=True, text=True, cwd=tmp_path)
+    again = subprocess.run(merge + ["--steps", "256"], capture_output=True, text=True, cwd=tmp_path)
     assert "merged 0 runs" in again.stdout and len(grid.read_csv(str(mine / "runs.csv"), grid.RUN_COLUMNS)) == 6
 
 
@@ -3054,6 +3071,7 @@ BAD_CLI = [
     ("go2_deploy.py", ["--policy", "{inputs}/garbage.pt"]),
     ("go2_deploy.py", ["--policy", "{inputs}/garbage.onnx"]),
     ("go2_deploy.py", ["--export-onnx", "{tmp}/no/such/folder/p.onnx"]),
+    ("go2_deploy.py", ["--export-onnx", "{tmp}/p.bin"]),  # --policy would not know it for ONNX
     ("results/go2_eval.py", ["--export-onnx", "{tmp}/p.onnx"]),  # the converter is go2_deploy.py's
     ("go2_deploy.py", ["--policy", "{inputs}/ant.pt"]),  # ours, but for another task
     ("go2_deploy.py", ["--xml", _GYM_ANT_XML]),  # an MJCF that is not a Go2
@@ -3129,6 +3147,7 @@ BAD_CLI = [
     ("flowcritic.py", ["--run-dir", "{inputs}/notes.txt/run"]),
     ("flowcritic.py", ["--track"]),  # wandb is not installed
     ("flowcritic.py", ["--resume", "{inputs}/garbage.pt"]),
+    ("flowcritic.py", ["--resume", "{root}/assets/go2/checkpoint.pt"]),  # in place: it would write into assets/
     ("flowcritic.py", ["--resume", "{inputs}/ant.pt"]),  # a policy, not a checkpoint
     ("flowcritic.py", ["--init-from", "{inputs}/garbage.pt"]),
     ("flowcritic.py", ["--resume", ""]),  # an empty $CKPT: not a fresh run in the current folder
@@ -3206,7 +3225,7 @@ def _bad_cli_runs(tmp_path_factory, _bad_inputs):
         tmp = tmp_path_factory.mktemp("bad_cli")
         (tmp / "existing.mp4").write_bytes(b"an earlier recording")
         (tmp / "toy.png").write_bytes(b"an earlier figure")
-        argv = [a.replace("{tmp}", str(tmp)).replace("{inputs}", str(_bad_inputs)) for a in argv]
+        argv = [a.replace("{tmp}", str(tmp)).replace("{inputs}", str(_bad_inputs)).replace("{root}", str(ROOT)) for a in argv]
         folders.append((tmp, _snapshot(tmp)))
         cases.append((ROOT / program, argv, tmp, env))
     shared_before = shared()

@@ -28,6 +28,7 @@ normalised scores and average probability of improvement over PPO with stratifie
 written to results/aggregate.json too; the share of runs in each mode of the bimodal tasks.
 """
 import argparse
+import contextlib
 import csv
 import fcntl
 import json
@@ -157,7 +158,7 @@ def read_csv(path, columns):
                 why = "missing" if row[c] is None else checks.get(c, lambda v: None)(row[c])
                 if why:
                     sys.exit(f"error: {where}, column {c}: {why}")
-            if "steps" in columns:  # runs.csv: one row per run, or a run would count as two seeds
+            if tuple(columns) in (RUN_COLUMNS, WEIGHT_COLUMNS):  # one row per run, or a run would count twice
                 if key(row) in seen:
                     sys.exit(f"error: {where} repeats the run of line {seen[key(row)]}"
                              f" ({' '.join(map(str, key(row)))})")
@@ -233,10 +234,25 @@ def record(job, run_dir, out):
     return row
 
 
-def merge(src, out):
+def read_locked(out):
+    """{name: rows} of out's three CSVs, read under the append lock held shared: no half-appended row is read
+    (a folder no append has touched has no lock file, and none is made for reading)."""
+    path = os.path.join(out, ".append.lock")
+    with open(path) if os.path.isfile(path) else contextlib.nullcontext() as lock:
+        if lock is not None:
+            fcntl.flock(lock, fcntl.LOCK_SH)
+        return {name: read_csv(os.path.join(out, name), cols) for name, cols in CSV_FILES}
+
+
+def merge(src, out, steps):
     """--merge: the runs of another results folder (e.g. a grid run on another machine) that out lacks, with
-    their curves and weights, appended under out's lock; both folders' rows are checked first."""
+    their curves and weights, appended under out's lock; both folders' rows are checked first, and a run of
+    another length than the grid's (--steps, within 5 %: a run ends at a whole batch) is refused."""
     theirs = {name: read_csv(os.path.join(src, name), cols) for name, cols in CSV_FILES}
+    for r in theirs["runs.csv"]:
+        if abs(int(r["steps"]) - steps) > 0.05 * steps:
+            sys.exit(f"error: --merge {src}: the run {' '.join(map(str, key(r)))} has {int(r['steps']):,} steps, "
+                     f"this grid's runs {steps:,} (--steps); merge it into another --out")
     for name, cols in CSV_FILES:
         read_csv(os.path.join(out, name), cols)
     with open(os.path.join(out, ".append.lock"), "a") as lock:
@@ -271,7 +287,7 @@ def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
     todo = pending(jobs, out)
     todo.sort(key=lambda j: not os.path.isfile(os.path.join(run_dir_of(j, runs_dir), "checkpoint.pt")))  # resume first
     say(f"{len(jobs) - len(todo)} of {len(jobs)} runs done; {len(todo)} to run, {n_jobs} at a time")
-    running, stop = {}, []
+    running, stop, failed = {}, [], []
 
     def on_signal(signum, frame):  # stop: the runs write their checkpoints, nothing new starts
         stop.append(signum)
@@ -304,10 +320,13 @@ def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
                 say(f"stopped {' '.join(map(str, job))}: it resumes from its checkpoint")
                 stop.append(p.returncode - 128)  # someone wants the cores: start nothing new
             else:
+                failed.append(job)
                 say(f"FAILED {' '.join(map(str, job))} (exit {p.returncode}), see {run_dir}/stdout.log")
     if stop:
         say("grid stopped; run the same command again to go on")
         sys.exit(128 + stop[0])
+    if failed:  # a scheduler must not count them as done
+        sys.exit(f"error: {len(failed)} of {len(jobs)} runs failed (see FAILED above)")
 
 
 # ----------------------------------------------------------------------------- report
@@ -649,7 +668,8 @@ def report(out, readme, fewer_runs=False):
     """Figures and the README block from the CSVs. Refused, before anything is written: no runs, a README
     without its markers, or a block that would report fewer runs than it does (unless fewer_runs)."""
     runs_csv, curves_csv = os.path.join(out, "runs.csv"), os.path.join(out, "curves.csv")
-    rows, curves = read_csv(runs_csv, RUN_COLUMNS), read_csv(curves_csv, CURVE_COLUMNS)
+    data = read_locked(out)
+    rows, curves = data["runs.csv"], data["curves.csv"]
     if not rows:
         sys.exit(f"error: no runs in {runs_csv}: nothing to report (run the grid first)")
     tests, agg = comparisons(rows), aggregate_json(rows)
@@ -660,7 +680,7 @@ def report(out, readme, fewer_runs=False):
     if labelled(rows):
         md += ("\n\nLabelled variants, not the paper's ([distribution.md](results/distribution.md#a-calibrated-variant-not-in-"
                "the-paper)); weights: the batch's 5th–95th percentile and share > 5 % from 1, mean over iterations and seeds:\n\n"
-               + variants_table(rows, tests, read_csv(os.path.join(out, "weights.csv"), WEIGHT_COLUMNS)))
+               + variants_table(rows, tests, data["weights.csv"]))
     md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
            "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
     text = None
@@ -728,18 +748,18 @@ def main():
     if a.jobs < 1 or a.steps < 1 or a.seeds < 1:
         sys.exit("error: --jobs, --steps and --seeds must be >= 1")
     repo = {os.path.join(ROOT, "results"), os.path.join(ROOT, "runs", "grid")}
-    if (a.steps != STEPS or a.extra) and not a.report and repo & {os.path.abspath(a.out), os.path.abspath(a.runs_dir)}:
+    ours = {os.path.abspath(a.out)} | (set() if a.merge else {os.path.abspath(a.runs_dir)})  # --merge runs nothing
+    if (a.steps != STEPS or a.extra) and not a.report and repo & ours:
         # a run's key is its task, critic, variant and seed: other runs there would pass for the grid's
         sys.exit(f"error: --steps and --extra make runs unlike the grid's ({STEPS:,} steps, no extra flags): "
                  f"give them their own --out and --runs-dir")
     if not os.path.isdir(a.out) or not os.access(a.out, os.W_OK):
         sys.exit(f"error: --out {a.out} is not a writable folder")
-    for name, columns in CSV_FILES:
-        read_csv(os.path.join(a.out, name), columns)  # a bad row is refused before the lock or any run
+    read_locked(a.out)  # a bad row is refused before the lock or any run
     if a.merge:
         if not os.path.isfile(os.path.join(a.merge, "runs.csv")):
             sys.exit(f"error: --merge {a.merge} has no runs.csv")
-        merge(a.merge, a.out)
+        merge(a.merge, a.out, a.steps)
         return report(a.out, a.readme, a.fewer_runs)
     if a.run:
         env, critic, variant, seed = a.run
