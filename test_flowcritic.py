@@ -2753,6 +2753,10 @@ def test_grid_records_the_weights_spread_merges_another_folder_and_tables_the_va
     assert cal[3].strip() == "16 ± 7 (2)" and cal[4].strip().startswith("+1 [") and cal[5].strip().startswith("+0 [")
     assert cal[6].strip() == "0.500–0.700, 100 %" and cal[7].strip() == "0.900–0.900, 90 %"
     assert "| calibrated |" not in grid.versus(rows, grid.comparisons(rows))  # the paper's table stays the paper's
+    tests = grid.comparisons(rows)  # two Holm families: a variant added does not move the paper's p
+    paper = tests[("versus", "Hopper", ("flow", "cpu"), ("mse", "cpu"))]
+    assert paper["family"] == 1 and paper["p_holm"] == paper["p"]
+    assert tests[("versus", "Hopper", ("flow", "calibrated"), ("mse", "cpu"))]["family"] == 2
     again = subprocess.run(merge + ["--steps", "256"], capture_output=True, text=True, cwd=tmp_path)
     assert "merged 0 runs" in again.stdout and len(grid.read_csv(str(mine / "runs.csv"), grid.RUN_COLUMNS)) == 6
 

@@ -22,7 +22,7 @@ truncated runs.csv must not quietly empty the README. A missing curves.csv is sa
 (curves.png is then left as it was).
 
 The statistics (see the comment above `RANDOM_RETURNS`): mean ± sample std (ddof 1) per cell; FlowCritic -
-each baseline by Welch's t-interval and test, Holm-corrected across all of the report's comparisons (a
+each baseline by Welch's t-interval and test, Holm-corrected within its family (the paper's; the variants') (a
 verdict other than "tie" only where the adjusted test rejects at 5 %); across tasks rliable's IQM of
 normalised scores and average probability of improvement over PPO with stratified bootstrap intervals,
 written to results/aggregate.json too; the share of runs in each mode of the bimodal tasks.
@@ -399,7 +399,9 @@ def holm(p):
 def comparisons(rows):
     """Every comparison the report shows, {(table, env, x, y): dict(d, lo, hi, p, p_holm, verdict)}, x and y
     (critic, variant) arms with >= 2 seeds each: FlowCritic - each baseline per task, each labelled variant -
-    PPO and - FlowCritic, and Table I's FlowCritic - PPO. Holm's correction runs across all of them."""
+    PPO and - FlowCritic, and Table I's FlowCritic - PPO. Holm's correction runs within two families: the
+    paper's method against the baselines (and Table I's contrast), and the labelled variants' comparisons,
+    so that adding a variant does not move the paper's verdicts."""
     res, pairs = groups(rows), []
     flow = ("flow", "cpu")
     for t in TASKS:
@@ -407,11 +409,13 @@ def comparisons(rows):
         pairs += [("versus", t, ("flow", v), y) for v in labelled(rows) for y in (("mse", "cpu"), flow)]
         pairs.append(("table1", t, ("flow", "table1"), ("mse", "table1")))
     pairs = [k for k in pairs if all(len(res.get((k[1], *arm), ())) >= 2 for arm in k[2:])]
-    tests = [welch(res[(k[1], *k[2])], res[(k[1], *k[3])]) for k in pairs]
     out = {}
-    for k, (d, lo, hi, p), ph in zip(pairs, tests, holm([t[3] for t in tests])):
-        verdict = "tie" if ph >= ALPHA else "wins" if d > 0 else "loses"
-        out[k] = dict(d=d, lo=lo, hi=hi, p=p, p_holm=float(ph), verdict=verdict)
+    for family in (True, False):  # the paper's method (x is FlowCritic or Table I's), then the labelled variants
+        ks = [k for k in pairs if (k[2][1] in ("cpu", "table1")) == family]
+        tests = [welch(res[(k[1], *k[2])], res[(k[1], *k[3])]) for k in ks]
+        for k, (d, lo, hi, p), ph in zip(ks, tests, holm([t[3] for t in tests])):
+            verdict = "tie" if ph >= ALPHA else "wins" if d > 0 else "loses"
+            out[k] = dict(d=d, lo=lo, hi=hi, p=p, p_holm=float(ph), verdict=verdict, family=len(ks))
     return out
 
 
@@ -674,12 +678,13 @@ def report(out, readme, fewer_runs=False):
         sys.exit(f"error: no runs in {runs_csv}: nothing to report (run the grid first)")
     tests, agg = comparisons(rows), aggregate_json(rows)
     md = (table(rows) + "\n\nFlowCritic − each baseline: difference [95 % Welch CI], Holm-adjusted p "
-          f"({len(tests)} tests), wins / loses if < 0.05:\n\n" + versus(rows, tests))
+          f"({sum(k[2][1] in ('cpu', 'table1') for k in tests)} tests), wins / loses if < 0.05:\n\n" + versus(rows, tests))
     if any(r["variant"] == "table1" for r in rows):
         md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
     if labelled(rows):
         md += ("\n\nLabelled variants, not the paper's ([distribution.md](results/distribution.md#a-calibrated-variant-not-in-"
-               "the-paper)); weights: the batch's 5th–95th percentile and share > 5 % from 1, mean over iterations and seeds:\n\n"
+               f"the-paper)), Holm within their {sum(k[2][1] not in ('cpu', 'table1') for k in tests)} tests; weights: "
+               "5th–95th percentile, share > 5 % from 1:\n\n"
                + variants_table(rows, tests, data["weights.csv"]))
     md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
            "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
