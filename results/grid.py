@@ -458,7 +458,7 @@ def aggregate(rows, reps=REPS, seed=0):
     for critic, variant in arms:
         # >= 2 seeds a side: one run has no spread for the bootstrap to resample (a variant's first seeds)
         tasks = [t for t in TASKS if len(res.get((t, critic, variant), ())) >= 2 and len(res.get((t, "mse", "cpu"), ())) >= 2]
-        if not tasks:
+        if not tasks or (variant != "cpu" and len(tasks) < 2):  # a variant on one task: its table row says it
             continue
         rng = np.random.default_rng(seed)
         norm = lambda t, x: (np.asarray(x, float) - RANDOM_RETURNS[t]) / (np.mean(res[(t, "mse", "cpu")]) - RANDOM_RETURNS[t])
@@ -561,9 +561,10 @@ def aggregate_table(agg):
 
 
 def modes(rows):
-    """The share of runs in each mode of the bimodal tasks (MODES' thresholds), per cpu-preset critic."""
+    """The share of runs in each mode of the bimodal tasks (MODES' thresholds), per cpu-preset critic (the paper's
+    arms: the variants' returns are in their own table)."""
     res = groups(rows)
-    arms = [(c, "cpu") for c in NAMES] + [("flow", v) for v in labelled(rows)]
+    arms = [(c, "cpu") for c in NAMES]
     arms = [a for a in arms if any(len(res.get((t, *a), ())) >= 2 for t in MODES)]
     lines = ["| upper mode | " + " | ".join(arm_name(*a) for a in arms) + " |", "|---" * (len(arms) + 1) + "|"]
     for t, (thr, up, down) in MODES.items():
