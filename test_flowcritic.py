@@ -2634,7 +2634,8 @@ def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_and_the_fift
     base = [t for (t, c, _, _), k in zip(jobs, kinds) if k == "base"]
     assert set(base[:36]) == set(grid.TASKS[:4]) and set(base[36:]) == {grid.TASKS[4]}
     after_main = max(i for i, k in enumerate(kinds) if k == "main") + 1
-    n_var = 3 * len(grid.SWEEP) + 5 + 25 * len(grid.VARIANT_GRID) - 3  # the sweep's calibrated seeds run once
+    n_var = len(set(jobs) & {j for j in jobs if j[2] in grid.SWEEP + grid.VARIANT_GRID or j[3] == 6})
+    assert n_var == 3 * len(grid.SWEEP) + 5 + 25 * len(grid.VARIANT_GRID) - 3 * len(set(grid.SWEEP) & set(grid.VARIANT_GRID))
     assert kinds[after_main + 36:] == ["other"] * (len(jobs) - after_main - 45 - n_var) + ["base"] * 9 + ["variant"] * n_var
     sweep = grid.grid(grid.TASKS, range(1, 6), range(1, 4), ("sweep", "variants"))
     assert sweep[:9] == [(grid.ABLATION_TASK, "flow", v, s) for s in (1, 2, 3) for v in grid.SWEEP]  # the sweep first
