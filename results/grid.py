@@ -66,8 +66,8 @@ VARIANTS = {
     "calibrated_alpha30": ["--target", "mixture", "--flow-scale", "--ode-solver", "heun", "--cov-alpha", "30"],
 }
 SWEEP = ("calibrated", "calibrated_alpha10", "calibrated_alpha30")  # on ABLATION_TASK, seeds 1-3
-# the labelled variants' rows: every task, the main seeds; alpha 10 by the sweep's rule (results/distribution.md)
-VARIANT_GRID = ("calibrated", "calibrated_alpha10")
+# the labelled variants' rows: every task, the main seeds; alpha 30 by the sweep's rule (results/distribution.md)
+VARIANT_GRID = ("calibrated", "calibrated_alpha30")
 # HalfCheetah: where the first seeds showed the largest gap between FlowCritic and PPO
 ABLATION_TASK = "HalfCheetah"
 ABLATIONS = ("no_vclip", "no_truncation", "no_cov_weight")
