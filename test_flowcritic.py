@@ -2639,6 +2639,8 @@ def test_grid_order_flow_and_mse_first_then_baselines_on_four_tasks_and_the_fift
     assert kinds[after_main + 36:] == ["other"] * (len(jobs) - after_main - 45 - n_var) + ["base"] * 9 + ["variant"] * n_var
     sweep = grid.grid(grid.TASKS, range(1, 6), range(1, 4), ("sweep", "variants"))
     assert sweep[:9] == [(grid.ABLATION_TASK, "flow", v, s) for s in (1, 2, 3) for v in grid.SWEEP]  # the sweep first
+    variants = [j for j in sweep[9:] if j[3] != 6]  # seed by seed: every variant on every task at seed s first
+    assert [s for _, _, _, s in variants] == sorted(s for _, _, _, s in variants)
     assert grid.grid(grid.TASKS, range(1, 6), range(1, 4), ("baselines",)) == [j for j, k in zip(jobs, kinds)
                                                                                if k == "base"]
 

@@ -98,7 +98,8 @@ def grid(tasks, seeds_main, seeds_base, parts=PARTS):
         ("sweep", [(ABLATION_TASK, "flow", v, s) for s in seeds_base for v in SWEEP if ABLATION_TASK in tasks]),
         # the paper's FlowCritic once more per task, now that runs log how much its weights vary (a sixth seed)
         ("weights", [(t, "flow", "cpu", len(seeds_main) + 1) for t in tasks]),
-        ("variants", [(t, "flow", v, s) for v in VARIANT_GRID for s in seeds_main for t in tasks]),
+        # seed by seed, both variants on every task: each seed added makes both comparisons one seed stronger
+        ("variants", [(t, "flow", v, s) for s in seeds_main for v in VARIANT_GRID for t in tasks]),
     ]
     jobs = [j for p, part in order if p in parts for j in part]
     return list(dict.fromkeys(jobs))  # a job in two parts (the sweep's calibrated seeds) runs once
