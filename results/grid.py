@@ -532,17 +532,19 @@ def weight_cell(ws, part):
     return f"{m('p5'):.3f}–{m('p95'):.3f}, {100 * m('off_5pct'):.0f} %"
 
 
-def variants_table(rows, tests, weights, tasks=TASKS):
-    """Per task, FlowCritic at the cpu preset and each labelled variant: mean ± std (n), the difference to PPO
-    and to FlowCritic (as versus), and how much the CoV weights varied (weights.csv: the seeds' mean 5th-95th
-    percentile of the batch's weights and share more than 5 % from 1, over the run / its last 10 %)."""
+def variants_table(rows, tests, weights, tasks=TASKS, variants=None):
+    """Per task, FlowCritic at the cpu preset and each labelled variant (default: all in rows): mean ± std (n),
+    the difference to PPO and to FlowCritic (as versus), and how much the CoV weights varied (weights.csv: the
+    seeds' mean 5th-95th percentile of the batch's weights and share more than 5 % from 1, over the run / its
+    last 10 %)."""
+    variants = labelled(rows) if variants is None else variants
     res, wts = groups(rows), {}
     for w in weights:
         wts.setdefault((w["env"], w["critic"], w["variant"]), []).append(w)
     lines = ["| task | variant | return | − PPO | − FlowCritic | weights: run | last 10 % |",
              "|---" * 7 + "|"]
-    for t in [t for t in tasks if any((t, "flow", v) in res for v in labelled(rows))]:
-        for v in ("cpu", *labelled(rows)):
+    for t in [t for t in tasks if any((t, "flow", v) in res for v in variants)]:
+        for v in ("cpu", *variants):
             if (t, "flow", v) not in res:
                 continue
             x, ws = res[(t, "flow", v)], wts.get((t, "flow", v))
@@ -684,11 +686,12 @@ def report(out, readme, fewer_runs=False):
           f"({sum(k[2][1] in ('cpu', 'table1') for k in tests)} tests), wins / loses if < 0.05:\n\n" + versus(rows, tests))
     if any(r["variant"] == "table1" for r in rows):
         md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
-    if labelled(rows):
+    shown = [v for v in VARIANT_GRID if v in labelled(rows)]  # the sweep's other alphas: results/distribution.md
+    if shown:
         md += ("\n\nLabelled variants, not the paper's ([distribution.md](results/distribution.md#a-calibrated-variant-not-in-"
-               f"the-paper)), Holm within their {sum(k[2][1] not in ('cpu', 'table1') for k in tests)} tests; weights: "
-               "5th–95th percentile, share > 5 % from 1:\n\n"
-               + variants_table(rows, tests, data["weights.csv"]))
+               f"the-paper)), Holm within their {sum(k[2][1] not in ('cpu', 'table1') for k in tests)} tests (the "
+               "sweep's included); weights: 5th–95th percentile, share > 5 % from 1:\n\n"
+               + variants_table(rows, tests, data["weights.csv"], variants=shown))
     md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
            "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
     text = None
