@@ -543,14 +543,16 @@ def variants_table(rows, tests, weights, tasks=TASKS, variants=None):
         wts.setdefault((w["env"], w["critic"], w["variant"]), []).append(w)
     lines = ["| task | variant | return | − PPO | − FlowCritic | weights: run | last 10 % |",
              "|---" * 7 + "|"]
-    for t in [t for t in tasks if any((t, "flow", v) in res for v in variants)]:
+    # every task with a variant's rows or a logged paper run: the paper's weights per task, variants or not
+    for t in [t for t in tasks if any((t, "flow", v) in res for v in variants) or (t, "flow", "cpu") in wts]:
         for v in ("cpu", *variants):
             if (t, "flow", v) not in res:
                 continue
             x, ws = res[(t, "flow", v)], wts.get((t, "flow", v))
             cell = f"{np.mean(x):.0f} ± {np.std(x, ddof=1):.0f} ({len(x)})" if len(x) > 1 else f"{x[0]:.0f} (1)"
             vs = [diff_cell(tests.get(("versus", t, ("flow", v), y))) for y in (("mse", "cpu"), ("flow", "cpu"))]
-            vs[1] = "–" if v == "cpu" else vs[1]
+            if v == "cpu":  # its return and its test against PPO are the tables' above (and counted there once)
+                cell, vs = "above", ["above", "–"]
             lines.append(f"| {t} | {'paper' if v == 'cpu' else v} | {cell} | {vs[0]} | {vs[1]} | "
                          f"{weight_cell(ws, 'all')} | {weight_cell(ws, 'last')} |")
     return "\n".join(lines)
@@ -687,10 +689,11 @@ def report(out, readme, fewer_runs=False):
     if any(r["variant"] == "table1" for r in rows):
         md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
     shown = [v for v in VARIANT_GRID if v in labelled(rows)]  # the sweep's other alphas: results/distribution.md
-    if shown:
-        md += ("\n\nLabelled variants, not the paper's ([distribution.md](results/distribution.md#a-calibrated-variant-not-in-"
-               f"the-paper)), Holm within their {sum(k[2][1] not in ('cpu', 'table1') for k in tests)} tests (the "
-               "sweep's included); weights: 5th–95th percentile, share > 5 % from 1:\n\n"
+    if shown or data["weights.csv"]:
+        md += ("\n\nHow much the CoV weights vary (the batch's 5th–95th percentile, share > 5 % from 1; the seeds that "
+               "log them), for the paper's FlowCritic and the labelled variants, not the paper's ([distribution.md]"
+               "(results/distribution.md#a-calibrated-variant-not-in-the-paper)), Holm within their "
+               f"{sum(k[2][1] not in ('cpu', 'table1') for k in tests)} tests (the sweep's included):\n\n"
                + variants_table(rows, tests, data["weights.csv"], variants=shown))
     md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
            "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
