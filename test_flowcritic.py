@@ -2669,7 +2669,7 @@ def test_results_table_from_a_synthetic_csv():
     cells = [c.strip() for c in hopper.split("|")[2:6]]
     assert cells[0].startswith("+9 [") and cells[0].endswith("wins") and cells[1:3] == ["–", "–"]
     assert cells[3].startswith("+6 [") and cells[3].endswith("wins")  # flow 10-12 vs qd 5-6, after Holm
-    assert ant.split("|")[2].strip().endswith("tie") and ant.split("|")[3].strip() == "–"
+    assert ant.split("|")[2].strip().endswith("n.s.") and ant.split("|")[3].strip() == "–"
     assert not any(l.startswith("| Humanoid") for l in vs)
 
 

@@ -23,7 +23,7 @@ truncated runs.csv must not quietly empty the README. A missing curves.csv is sa
 
 The statistics (see the comment above `RANDOM_RETURNS`): mean ± sample std (ddof 1) per cell; FlowCritic -
 each baseline by Welch's t-interval and test, Holm-corrected within its family (the paper's; the variants') (a
-verdict other than "tie" only where the adjusted test rejects at 5 %); across tasks rliable's IQM of
+verdict other than "n.s." (not significant) only where the adjusted test rejects at 5 %); across tasks rliable's IQM of
 normalised scores and average probability of improvement over PPO with stratified bootstrap intervals,
 written to results/aggregate.json too; the share of runs in each mode of the bimodal tasks.
 """
@@ -334,7 +334,8 @@ def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
 # ----------------------------------------------------------------------------- report
 # The statistics (issue 39 §3). Per cell, FlowCritic - a baseline: the mean difference with its 95 % Welch
 # t-interval and Welch's two-sided p (scipy.stats.ttest_ind, equal_var=False), Holm-corrected across every
-# comparison the report shows; "wins" / "loses" only where the Holm-adjusted p is below 5 %, else "tie".
+# comparison the report shows; "wins" / "loses" only where the Holm-adjusted p is below 5 %, else "n.s.": not significant, which at
+# these seed counts and interval widths is not a demonstrated tie.
 # Welch, not an exact permutation test: at 3 vs 3 seeds a permutation test has 20 arrangements, so its
 # smallest two-sided p is 0.1, and at 5 vs 5 it is 2/252 = 0.008, above Holm's first threshold 0.05/19: it
 # could never reject here. Welch gives an interval on the difference and keeps its 95 % coverage at these
@@ -416,7 +417,7 @@ def comparisons(rows):
         ks = [k for k in pairs if (k[2][1] in ("cpu", "table1")) == family]
         tests = [welch(res[(k[1], *k[2])], res[(k[1], *k[3])]) for k in ks]
         for k, (d, lo, hi, p), ph in zip(ks, tests, holm([t[3] for t in tests])):
-            verdict = "tie" if ph >= ALPHA else "wins" if d > 0 else "loses"
+            verdict = "n.s." if ph >= ALPHA else "wins" if d > 0 else "loses"
             out[k] = dict(d=d, lo=lo, hi=hi, p=p, p_holm=float(ph), verdict=verdict, family=len(ks))
     return out
 
@@ -553,7 +554,7 @@ def variants_table(rows, tests, weights, tasks=TASKS, variants=None):
             vs = [diff_cell(tests.get(("versus", t, ("flow", v), y))) for y in (("mse", "cpu"), ("flow", "cpu"))]
             if v == "cpu":  # its return and its test against PPO are the tables' above (and counted there once)
                 cell, vs = "above", ["above", "–"]
-            lines.append(f"| {t} | {'paper' if v == 'cpu' else v} | {cell} | {vs[0]} | {vs[1]} | "
+            lines.append(f"| {t} | {'FlowCritic' if v == 'cpu' else v} | {cell} | {vs[0]} | {vs[1]} | "
                          f"{weight_cell(ws, 'all')} | {weight_cell(ws, 'last')} |")
     return "\n".join(lines)
 
@@ -685,15 +686,21 @@ def report(out, readme, fewer_runs=False):
         sys.exit(f"error: no runs in {runs_csv}: nothing to report (run the grid first)")
     tests, agg = comparisons(rows), aggregate_json(rows)
     md = (table(rows) + "\n\nFlowCritic − each baseline: difference [95 % Welch CI], Holm-adjusted p "
-          f"({sum(k[2][1] in ('cpu', 'table1') for k in tests)} tests), wins / loses if < 0.05:\n\n" + versus(rows, tests))
+          f"({sum(k[2][1] in ('cpu', 'table1') for k in tests)} tests: these and Table I's below), wins / loses if < 0.05, "
+          "else n.s.:\n\n" + versus(rows, tests))
+    paper = sorted((c["p_holm"], k) for k, c in tests.items() if k[2][1] in ("cpu", "table1"))
+    if paper:
+        md += ("\n\nSmallest Holm-adjusted p of the paper's method: " + "; ".join(
+            f"{p:.2f} ({k[1]}{', Table I' if k[0] == 'table1' else ''}, − {NAMES[k[3][0]]})" for p, k in paper[:2]) + ".")
     if any(r["variant"] == "table1" for r in rows):
         md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
     shown = [v for v in VARIANT_GRID if v in labelled(rows)]  # the sweep's other alphas: results/distribution.md
     if shown or data["weights.csv"]:
-        md += ("\n\nHow much the CoV weights vary (the batch's 5th–95th percentile, share > 5 % from 1; the seeds that "
-               "log them), for the paper's FlowCritic and the labelled variants, not the paper's ([distribution.md]"
-               "(results/distribution.md#a-calibrated-variant-not-in-the-paper)), Holm within their "
-               f"{sum(k[2][1] not in ('cpu', 'table1') for k in tests)} tests (the sweep's included):\n\n"
+        md += ("\n\nHow much the CoV weights vary (the batch's 5th–95th percentile, share > 5 % from 1; mean over the "
+               "seeds that log them, FlowCritic's sixth only), for the paper's FlowCritic (its return: the first "
+               "table) and the labelled variants, not the paper's ([distribution.md](results/distribution.md#a-"
+               f"calibrated-variant-not-in-the-paper)), Holm within their {sum(k[2][1] not in ('cpu', 'table1') for k in tests)} "
+               "tests (the α sweep's included; its α = 10 rows are in distribution.md):\n\n"
                + variants_table(rows, tests, data["weights.csv"], variants=shown))
     md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
            "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
