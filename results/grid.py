@@ -685,8 +685,9 @@ def report(out, readme, fewer_runs=False):
     if not rows:
         sys.exit(f"error: no runs in {runs_csv}: nothing to report (run the grid first)")
     tests, agg = comparisons(rows), aggregate_json(rows)
+    t1 = ", Table I's below included" if any(k[0] == "table1" for k in tests) else ""
     md = (table(rows) + "\n\nFlowCritic − each baseline: difference [95 % Welch CI], Holm-adjusted p "
-          f"({sum(k[2][1] in ('cpu', 'table1') for k in tests)} tests: these and Table I's below), wins / loses if < 0.05, "
+          f"({sum(k[2][1] in ('cpu', 'table1') for k in tests)} tests{t1}), wins / loses if < 0.05, "
           "else n.s.:\n\n" + versus(rows, tests))
     paper = sorted((c["p_holm"], k) for k, c in tests.items() if k[2][1] in ("cpu", "table1"))
     if paper:
