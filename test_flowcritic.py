@@ -2767,11 +2767,13 @@ def test_grid_records_the_weights_spread_merges_another_folder_and_tables_the_va
 def test_grid_report_writes_aggregate_json_and_the_readme_block(tmp_path):
     rows = [dict(_GOOD_RUN, env=t, critic=c, seed=str(s), eval_return=str(v + 100 * s + (2000 if c == "flow" else 0)))
             for t in ("Hopper", "Ant") for c in ("flow", "mse") for s in range(5) for v in [1000]]
+    rows += [dict(_GOOD_RUN, env="Hopper", variant="calibrated", seed=str(s), eval_return=str(3000 + 100 * s)) for s in (0, 1)]
     with open(tmp_path / "runs.csv", "w", newline="") as f:
         w = csv.DictWriter(f, grid.RUN_COLUMNS)
         w.writeheader()
         w.writerows(rows)
     (tmp_path / "README.md").write_text(f"intro\n{grid.BEGIN}\n{grid.END}\nafter\n")
+    (tmp_path / "benchmarks.md").write_text(f"notes\n{grid.VBEGIN}\nold\n{grid.VEND}\nmore\n")
     p = subprocess.run([sys.executable, str(ROOT / "results" / "grid.py"), "--report", "--out", str(tmp_path),
                         "--readme", str(tmp_path / "README.md")], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert p.returncode == 0, p.stderr
@@ -2783,6 +2785,11 @@ def test_grid_report_writes_aggregate_json_and_the_readme_block(tmp_path):
     text = (tmp_path / "README.md").read_text()
     assert text.startswith("intro\n") and text.endswith("after\n") and "(2 tests)" in text
     assert text.count(" wins |") == 2 and "| FlowCritic | 2 |" in text  # a +2,000 gap survives Holm on both tasks
+    short = next(l for l in text.splitlines() if l.startswith("| Hopper | –; – |"))  # no weights.csv: no weights
+    assert short.split("|")[3].strip().startswith("3050 ± 71 (2); -150 [") and short.endswith("n.s.; – |")
+    bench = (tmp_path / "benchmarks.md").read_text()  # the variants' full rows, between its own markers
+    assert bench.startswith("notes\n") and bench.endswith("more\n") and "old" not in bench
+    assert "| Hopper | calibrated | 3050 ± 71 (2) |" in bench and "| Hopper | FlowCritic | 3200 ± 158 (5) |" in bench
 
 
 def test_grid_report_into_another_folder_leaves_the_readme_alone(tmp_path):

@@ -552,10 +552,28 @@ def variants_table(rows, tests, weights, tasks=TASKS, variants=None):
             x, ws = res[(t, "flow", v)], wts.get((t, "flow", v))
             cell = f"{np.mean(x):.0f} ± {np.std(x, ddof=1):.0f} ({len(x)})" if len(x) > 1 else f"{x[0]:.0f} (1)"
             vs = [diff_cell(tests.get(("versus", t, ("flow", v), y))) for y in (("mse", "cpu"), ("flow", "cpu"))]
-            if v == "cpu":  # its return and its test against PPO are the tables' above (and counted there once)
-                cell, vs = "above", ["above", "–"]
+            vs[1] = "–" if v == "cpu" else vs[1]
             lines.append(f"| {t} | {'FlowCritic' if v == 'cpu' else v} | {cell} | {vs[0]} | {vs[1]} | "
                          f"{weight_cell(ws, 'all')} | {weight_cell(ws, 'last')} |")
+    return "\n".join(lines)
+
+
+def variants_summary(rows, tests, weights, variants, tasks=TASKS):
+    """The README's short form of variants_table, one row per task: FlowCritic's weights (run; last 10 %), then
+    per variant its return, its difference to FlowCritic and its weights over the last 10 %."""
+    res, wts = groups(rows), {}
+    for w in weights:
+        wts.setdefault((w["env"], w["critic"], w["variant"]), []).append(w)
+    lines = ["| task | FlowCritic's weights: run; last 10 % | " + " | ".join(variants) + " |",
+             "|---" * (2 + len(variants)) + "|"]
+    for t in [t for t in tasks if any((t, "flow", v) in res for v in variants) or (t, "flow", "cpu") in wts]:
+        cells = [f"{weight_cell(wts.get((t, 'flow', 'cpu')), 'all')}; {weight_cell(wts.get((t, 'flow', 'cpu')), 'last')}"]
+        for v in variants:
+            x = res.get((t, "flow", v))
+            ret = "–" if not x else f"{np.mean(x):.0f} ± {np.std(x, ddof=1):.0f} ({len(x)})" if len(x) > 1 else f"{x[0]:.0f} (1)"
+            cells.append("–" if not x else f"{ret}; {diff_cell(tests.get(('versus', t, ('flow', v), ('flow', 'cpu'))))}; "
+                         f"{weight_cell(wts.get((t, 'flow', v)), 'last')}")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -664,11 +682,13 @@ def plot_ablations(rows, path, task=ABLATION_TASK):
 
 
 BEGIN, END = "<!-- results-table:begin -->", "<!-- results-table:end -->"  # the README's block
+# results/benchmarks.md's block: every labelled variant's full rows (the README has their short form)
+VBEGIN, VEND = "<!-- variants-table:begin -->", "<!-- variants-table:end -->"
 
 
-def block_span(text):
+def block_span(text, begin=BEGIN, end=END):
     """(start, end) of what lies between the README's BEGIN and END markers, or None without them."""
-    return (text.index(BEGIN) + len(BEGIN), text.index(END)) if BEGIN in text and END in text else None
+    return (text.index(begin) + len(begin), text.index(end)) if begin in text and end in text else None
 
 
 def runs_in(md):
@@ -697,12 +717,12 @@ def report(out, readme, fewer_runs=False):
         md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
     shown = [v for v in VARIANT_GRID if v in labelled(rows)]  # the sweep's other alphas: results/distribution.md
     if shown or data["weights.csv"]:
-        md += ("\n\nHow much the CoV weights vary (the batch's 5th–95th percentile, share > 5 % from 1; mean over the "
-               "seeds that log them, FlowCritic's sixth only), for the paper's FlowCritic (its return: the first "
-               "table) and the labelled variants, not the paper's ([distribution.md](results/distribution.md#a-"
-               f"calibrated-variant-not-in-the-paper)), Holm within their {sum(k[2][1] not in ('cpu', 'table1') for k in tests)} "
-               "tests (the α sweep's included; its α = 10 rows are in distribution.md):\n\n"
-               + variants_table(rows, tests, data["weights.csv"], variants=shown))
+        md += ("\n\nThe CoV weights (the batch's 5th–95th percentile, share > 5 % from 1; FlowCritic: its sixth seed) and "
+               "the labelled variants, not the paper's ([what they are](results/distribution.md#a-calibrated-variant-not-"
+               "in-the-paper); per variant: return; − FlowCritic, Holm within the variants' "
+               f"{sum(k[2][1] not in ('cpu', 'table1') for k in tests)} tests; weights over the last 10 %; "
+               "[all rows](results/benchmarks.md#the-labelled-variants)):\n\n"
+               + variants_summary(rows, tests, data["weights.csv"], shown))
     md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
            "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
     text = None
@@ -722,6 +742,12 @@ def report(out, readme, fewer_runs=False):
     if text is not None:
         with open(readme, "w") as f:
             f.write(text)
+    bench = os.path.join(out, "benchmarks.md")  # --out results/: its block; another --out has none
+    if os.path.isfile(bench) and block_span(open(bench).read(), VBEGIN, VEND):
+        btext = open(bench).read()
+        a, b = block_span(btext, VBEGIN, VEND)
+        with open(bench, "w") as f:
+            f.write(btext[:a] + "\n" + variants_table(rows, tests, data["weights.csv"]) + "\n" + btext[b:])
     with open(os.path.join(out, "aggregate.json"), "w") as f:
         json.dump(agg, f, indent=1)
         f.write("\n")
