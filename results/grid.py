@@ -579,7 +579,7 @@ def variants_summary(rows, tests, weights, variants, tasks=TASKS):
 
 def aggregate_table(agg):
     lines = ["| X | tasks | IQM | P(X > PPO) |", "|---|---|---|---|"]
-    f = lambda s, nd=2: f"{s[0]:.{nd}f} [{s[1]:.{nd}f}, {s[2]:.{nd}f}]"
+    f = lambda s, nd=3: f"{s[0]:.{nd}f} [{s[1]:.{nd}f}, {s[2]:.{nd}f}]"  # 3 places: 0.996 is not 1.00
     for name, a in agg.items():
         lines.append(f"| {name} | {len(a['tasks'])} | {f(a['iqm'])} | {f(a['p_improvement'])} |")
     return "\n".join(lines)
