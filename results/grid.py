@@ -333,9 +333,9 @@ def run_grid(jobs, out, runs_dir, steps, extra, n_jobs):
 
 # ----------------------------------------------------------------------------- report
 # The statistics (issue 39 §3). Per cell, FlowCritic - a baseline: the mean difference with its 95 % Welch
-# t-interval and Welch's two-sided p (scipy.stats.ttest_ind, equal_var=False), Holm-corrected across every
-# comparison the report shows; "wins" / "loses" only where the Holm-adjusted p is below 5 %, else "n.s.": not significant, which at
-# these seed counts and interval widths is not a demonstrated tie.
+# t-interval and Welch's two-sided p (scipy.stats.ttest_ind, equal_var=False), Holm-corrected within its
+# family (comparisons()); "wins" / "loses" only where the Holm-adjusted p is below 5 %, else "n.s.": not
+# significant, which at these seed counts and interval widths is not a demonstrated tie.
 # Welch, not an exact permutation test: at 3 vs 3 seeds a permutation test has 20 arrangements, so its
 # smallest two-sided p is 0.1, and at 5 vs 5 it is 2/252 = 0.008, above Holm's first threshold 0.05/19: it
 # could never reject here. Welch gives an interval on the difference and keeps its 95 % coverage at these
@@ -422,6 +422,19 @@ def comparisons(rows):
     return out
 
 
+def seeds_cell(x):
+    """A cell of returns over seeds: 'mean ± sample std (n)', or 'x (1)' for one seed."""
+    return f"{np.mean(x):.0f} ± {np.std(x, ddof=1):.0f} ({len(x)})" if len(x) > 1 else f"{x[0]:.0f} (1)"
+
+
+def weights_by_arm(weights):
+    """weights.csv's rows grouped by (env, critic, variant)."""
+    wts = {}
+    for w in weights:
+        wts.setdefault((w["env"], w["critic"], w["variant"]), []).append(w)
+    return wts
+
+
 def diff_cell(c):
     """'d [low, high] p_Holm: verdict', or '–' where a side has fewer than 2 seeds."""
     if c is None:
@@ -503,7 +516,7 @@ def table(rows, tasks=TASKS, variant="cpu", critics=("flow", "mse", "avc", "cve"
             if not v:
                 cells.append("–")
                 continue
-            cell = f"{np.mean(v):.0f} ± {np.std(v, ddof=1):.0f} ({len(v)})" if len(v) > 1 else f"{v[0]:.0f} (1)"
+            cell = seeds_cell(v)
             cells.append(f"**{cell}**" if a == best and len(means) > 1 else cell)
         if tests:
             cells.append(diff_cell(tests.get((variant, t, ("flow", variant), ("mse", variant)))))
@@ -539,9 +552,7 @@ def variants_table(rows, tests, weights, tasks=TASKS, variants=None):
     seeds' mean 5th-95th percentile of the batch's weights and share more than 5 % from 1, over the run / its
     last 10 %)."""
     variants = labelled(rows) if variants is None else variants
-    res, wts = groups(rows), {}
-    for w in weights:
-        wts.setdefault((w["env"], w["critic"], w["variant"]), []).append(w)
+    res, wts = groups(rows), weights_by_arm(weights)
     lines = ["| task | variant | return | − PPO | − FlowCritic | weights: run | last 10 % |",
              "|---" * 7 + "|"]
     # every task with a variant's rows or a logged paper run: the paper's weights per task, variants or not
@@ -550,7 +561,7 @@ def variants_table(rows, tests, weights, tasks=TASKS, variants=None):
             if (t, "flow", v) not in res:
                 continue
             x, ws = res[(t, "flow", v)], wts.get((t, "flow", v))
-            cell = f"{np.mean(x):.0f} ± {np.std(x, ddof=1):.0f} ({len(x)})" if len(x) > 1 else f"{x[0]:.0f} (1)"
+            cell = seeds_cell(x)
             vs = [diff_cell(tests.get(("versus", t, ("flow", v), y))) for y in (("mse", "cpu"), ("flow", "cpu"))]
             vs[1] = "–" if v == "cpu" else vs[1]
             lines.append(f"| {t} | {'FlowCritic' if v == 'cpu' else v} | {cell} | {vs[0]} | {vs[1]} | "
@@ -561,17 +572,14 @@ def variants_table(rows, tests, weights, tasks=TASKS, variants=None):
 def variants_summary(rows, tests, weights, variants, tasks=TASKS):
     """The README's short form of variants_table, one row per task: FlowCritic's weights (run; last 10 %), then
     per variant its return, its difference to FlowCritic and its weights over the last 10 %."""
-    res, wts = groups(rows), {}
-    for w in weights:
-        wts.setdefault((w["env"], w["critic"], w["variant"]), []).append(w)
+    res, wts = groups(rows), weights_by_arm(weights)
     lines = ["| task | FlowCritic's weights: run; last 10 % | " + " | ".join(variants) + " |",
              "|---" * (2 + len(variants)) + "|"]
     for t in [t for t in tasks if any((t, "flow", v) in res for v in variants) or (t, "flow", "cpu") in wts]:
         cells = [f"{weight_cell(wts.get((t, 'flow', 'cpu')), 'all')}; {weight_cell(wts.get((t, 'flow', 'cpu')), 'last')}"]
         for v in variants:
             x = res.get((t, "flow", v))
-            ret = "–" if not x else f"{np.mean(x):.0f} ± {np.std(x, ddof=1):.0f} ({len(x)})" if len(x) > 1 else f"{x[0]:.0f} (1)"
-            cells.append("–" if not x else f"{ret}; {diff_cell(tests.get(('versus', t, ('flow', v), ('flow', 'cpu'))))}; "
+            cells.append("–" if not x else f"{seeds_cell(x)}; {diff_cell(tests.get(('versus', t, ('flow', v), ('flow', 'cpu'))))}; "
                          f"{weight_cell(wts.get((t, 'flow', v)), 'last')}")
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -687,7 +695,7 @@ VBEGIN, VEND = "<!-- variants-table:begin -->", "<!-- variants-table:end -->"
 
 
 def block_span(text, begin=BEGIN, end=END):
-    """(start, end) of what lies between the README's BEGIN and END markers, or None without them."""
+    """(start, end) of what lies between the markers (the README's by default), or None without them."""
     return (text.index(begin) + len(begin), text.index(end)) if begin in text and end in text else None
 
 
@@ -743,8 +751,8 @@ def report(out, readme, fewer_runs=False):
         with open(readme, "w") as f:
             f.write(text)
     bench = os.path.join(out, "benchmarks.md")  # --out results/: its block; another --out has none
-    if os.path.isfile(bench) and block_span(open(bench).read(), VBEGIN, VEND):
-        btext = open(bench).read()
+    btext = open(bench).read() if os.path.isfile(bench) else ""
+    if block_span(btext, VBEGIN, VEND):
         a, b = block_span(btext, VBEGIN, VEND)
         with open(bench, "w") as f:
             f.write(btext[:a] + "\n" + variants_table(rows, tests, data["weights.csv"]) + "\n" + btext[b:])
