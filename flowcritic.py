@@ -1120,7 +1120,10 @@ class Runner:
                 print(f"nothing to do: the run is at step {self.ckpt['global_step']} and --total-timesteps is "
                       f"{args.total_timesteps}")
             self.summary = json.load(open(path)) if os.path.isfile(path) else {"global_step": self.ckpt["global_step"]}
-        self.stop, self.handlers, self.lr_rebase = [], {}, None
+        # signals: what this process received; stop: what every rank agreed on at the end of an iteration (torchrun:
+        # a signal can land between the agreement and the loop's test on one rank only; acting on it there would
+        # leave the other rank alone in the next iteration's collectives)
+        self.signals, self.stop, self.handlers, self.lr_rebase = [], [], {}, None
         self.provenance = {**git_commit(), "resumed": False}  # where the run started; a resume keeps it
         self.history, self.eval_history, self.weight_history, self.wall_before = [], [], [], 0.0
 
@@ -1210,14 +1213,19 @@ class Runner:
 
     def __enter__(self):
         def on_signal(signum, frame):  # Ctrl-C / SIGTERM (a scheduler's stop): end the iteration, checkpoint, exit
-            self.stop.append(signum)
+            self.signals.append(signum)
 
         if threading.current_thread() is threading.main_thread():
             self.handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         self.start_time, self.start_step = time.time(), self.global_step
         if self.eval_env is not None and self.global_step == 0 and not self.eval_history:
             self.evaluate()
+        self.agree_stop()  # a signal during that evaluation stops the run at step 0
         return self
+
+    def agree_stop(self):
+        if self.dp.any(self.signals):  # torchrun: a signal to one rank stops them all, at the same iteration
+            self.stop = self.signals[:1] or [signal.SIGTERM]
 
     def __exit__(self, kind, error, tb):
         if kind is None and not self.dp.rank and not all(os.path.isfile(os.path.join(self.run_dir, f)) for f in RUN_FILES[:2]):
@@ -1298,8 +1306,7 @@ class Runner:
                   f"(collect {collect:.2f}s learn {learn:.2f}s) v_loss {scalars['losses/value_loss']:.4f} "
                   + (f"cov {scalars['charts/cov_mean']:.3f} " if a.critic == "flow" else "")
                   + "".join(f"{k} {v:.3g} " for k, v in self.metrics.items()) + f"ETA {eta / 60:.1f} min", flush=True)
-        if self.dp.any(self.stop) and not self.stop:  # torchrun: a signal to one rank stops them all
-            self.stop.append(signal.SIGTERM)
+        self.agree_stop()
         if iteration % a.checkpoint_every == 0 or iteration == self.num_iterations or self.stop or (
                 a.keep_every and iteration % a.keep_every == 0):
             self.save()

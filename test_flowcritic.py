@@ -1280,6 +1280,23 @@ def test_torchrun_trains_logs_and_checkpoints_once_and_resumes(tmp_path):
     assert "Traceback" not in p.stderr.split("elastic/multiprocessing/api.py")[0]  # the ranks' own: no traceback
 
 
+def test_a_signal_after_the_ranks_agree_waits_for_the_next_agreement(tmp_path, monkeypatch):
+    """The loop, the checkpoint and the summary act only on the stop every rank agreed on. A signal that lands
+    just after an agreement (on one rank of torchrun, that rank alone would leave the loop while the other waits
+    in the next iteration's collectives) stops the run one iteration later, at the next agreement."""
+    real = fc.Runner.agree_stop
+
+    def late(self):
+        real(self)
+        if self.iteration == 2 and not self.signals:
+            os.kill(os.getpid(), signal.SIGTERM)  # noted by the handler, after this iteration's agreement
+
+    monkeypatch.setattr(fc.Runner, "agree_stop", late)
+    s = fc.train(tiny_args(tmp_path, total_timesteps=128 * 6), quiet=True)
+    assert s["stopped_by"] == "SIGTERM" and s["global_step"] == 3 * 128
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["iteration"] == 3
+
+
 def test_a_signal_to_torchrun_stops_every_rank_with_one_checkpoint(tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
