@@ -2990,6 +2990,23 @@ def test_tb_curves_warns_of_a_cut_or_corrupt_event_file(tmp_path):
 
 # ===================================================================== results/distribution.py
 
+def test_mixture_moments_match_the_mixture_targets_own_draws():
+    """distribution.mixture_moments (closed form) against fc.mixture_target drawn 400k times on one rollout
+    with an episode end at step 5, Gaussian bootstraps of known mean and variance per step."""
+    K, S, gamma, lam = 8, 400_000, 0.9, 0.7
+    g = torch.Generator().manual_seed(0)
+    rewards, m, v = torch.rand(K, 1, generator=g), torch.randn(K, 1, generator=g), torch.rand(K, 1, generator=g)
+    term = torch.zeros(K, 1, dtype=torch.bool)
+    term[5] = True
+    alive = torch.cumsum(term.long(), 0) == 0  # lives on after step k
+    torch.manual_seed(1)
+    boots = m[..., None].double() + v[..., None].sqrt().double() * torch.randn(K, 1, S, dtype=torch.float64)
+    z0 = fc.mixture_target(rewards.double(), boots, term, term, gamma, lam)[0, 0]
+    m1, m2 = distribution.mixture_moments(rewards.double(), alive, m.double(), v.double(), gamma, lam)
+    assert float(m1) == pytest.approx(float(z0.mean()), abs=3e-3)
+    assert float(m2 - m1**2) == pytest.approx(float(z0.var()), rel=1e-2)
+
+
 def test_distribution_script_builds_the_task_with_the_runs_env_kwargs(tmp_path, monkeypatch):
     run = tmp_path / "run"
     assert _run(*tiny_cli(env_kwargs='{"frame_skip": 2, "healthy_reward": 0.5}', total_timesteps=128,

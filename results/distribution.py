@@ -91,6 +91,20 @@ def sampler_check(out, grad_steps=3000, within=0.05, across=0.5, obs_dim=8):
         json.dump(results, f, indent=1)
 
 
+def mixture_moments(rewards, alive, boot_mean, boot_var, gamma, lam):
+    """The mean and second moment of mixture_target's z_0 per rollout, in closed form: z_0 = sum_{k<n} gamma^k r_k
+    + gamma^n Z(s_n), n = k + 1 with probability (1 - lam) lam^k (the rest at n = K), no bootstrap once the
+    episode has ended (it then holds the whole return). rewards [K, B]; alive [K, B]: the episode lives on
+    after step k; boot_mean, boot_var [K, B]: Z's mean and variance at s_{k+1}."""
+    K = rewards.shape[0]
+    k = torch.arange(K, dtype=torch.float64)[:, None]
+    p = (1 - lam) * lam**k
+    p[-1] = lam ** (K - 1)
+    live_before = torch.cat([torch.ones_like(alive[:1]), alive[:-1]])
+    x = torch.cumsum(gamma**k * rewards * live_before, 0) + torch.where(alive, gamma ** (k + 1) * boot_mean, 0.0)
+    return (p * x).sum(0), (p * (x**2 + torch.where(alive, gamma ** (2 * k + 2) * boot_var, 0.0))).sum(0)
+
+
 def main():
     p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ckpt", help="checkpoint.pt of a flow run on a built-in MuJoCo task")
@@ -172,11 +186,18 @@ def main():
     obs = mc.set_state(np.repeat(qpos, a.rollouts, 0), np.repeat(qvel, a.rollouts, 0))
     ret = torch.zeros(a.states * a.rollouts, dtype=torch.float64)
     alive = torch.ones_like(ret, dtype=torch.bool)
+    # On the same rollouts, the critic's own mixture target at each first state (mixture_moments): per step,
+    # the rewards, whether the episode lives on, and Z's mean and variance at s_{k+1} from 4 critic samples
+    # (their own generator: the rollouts draw as they did without this), over the rollout length of training.
+    K, gen, steps = min(a.horizon, args.num_steps), torch.Generator().manual_seed(a.seed), []
     with torch.inference_mode():
         for k in range(a.horizon):
             obs, r, term, trunc, _ = mc.step(torch.clamp(actor.dist(nrm(obs)).sample(), lo, hi))
             ret += torch.where(alive, args.gamma**k * r.double() / scale, 0.0)
             alive &= ~(term | trunc)
+            if k < K:
+                zk = critic.sample(cnrm(mc.critic_obs()), torch.randn(len(ret), 4, generator=gen)).double()
+                steps.append((r.double() / scale, alive.clone(), zk.mean(1), zk.var(1)))
         z_end = critic.sample(cnrm(mc.critic_obs()), torch.randn(len(ret), args.n_samples))
         ret += torch.where(alive, args.gamma**a.horizon * fc.truncated_mean(z_end, args.trunc_m).double(), 0.0)
     mc.close()
@@ -213,6 +234,20 @@ def main():
         "v_trunc_noise_median": float(np.median(v_draws.std(1))), "v_spread_over_states": float(z.mean(1).std()),
         "v_trunc_bias_median": float(np.median(v_draws.mean(1) - z.mean(1))),
     }
+    # The critic against its own mixture target at s (one Bellman step of --target mixture from the critic's
+    # outputs, whatever the run's target): std ratios to the critic's and to the MC returns; and the target's
+    # part from G_n + gamma^n E[Z(s_n)] alone, whose variance with exact means is at most Var G (total variance:
+    # Var G - E[gamma^2n Var Z(s_n)]), ~(1 - E[gamma^2n]) Var G where Var Z is alike across states.
+    rew, live, boot_m, boot_v = (torch.stack(x) for x in zip(*steps))
+    moments = [mixture_moments(rew, live, boot_m, v, args.gamma, args.gae_lambda) for v in (boot_v, 0 * boot_v)]
+    (m1, m2), (_, m2_mean) = [(x.view(a.states, a.rollouts).mean(1) for x in m) for m in moments]
+    var_t, var_tm = (m2 - m1**2).numpy(), (m2_mean - m1**2).numpy()
+    one = torch.ones(K, 1, dtype=torch.float64)
+    e2n = float(mixture_moments(0 * one, one.bool(), one, 0 * one, args.gamma, args.gae_lambda)[1])  # E[gamma^2n]
+    res["target_std_over_critic_std_median"] = float(np.median(np.sqrt(var_t) / z_std))
+    res["target_std_over_mc_std_median"] = float(np.median(np.sqrt(var_t) / mc_std))
+    res["target_mean_part_over_mc_var_median"] = float(np.median(var_tm / mc_ret.var(1, ddof=1)))
+    res["one_minus_e_gamma_2n"] = 1 - e2n
     print(json.dumps(res))
 
     import matplotlib
