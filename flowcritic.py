@@ -1090,6 +1090,13 @@ def cpu_name():
         return platform.processor() or platform.machine()
 
 
+def quiet_writer_thread(e, default=threading.excepthook):
+    """TensorBoard writes from a thread: an OSError there (a full disk) is re-raised at the run's next write, which
+    ends the run in one line (Runner.__exit__); the thread's own traceback would only repeat it."""
+    if not (issubclass(e.exc_type, OSError) and type(e.thread).__name__ == "_AsyncWriterThread"):
+        default(e)
+
+
 class Runner:
     """The run around train()'s loop (rsl_rl's runner): validation, the run folder and TensorBoard, checkpoints
     with resume and --init-from as one code path, Ctrl-C / SIGTERM, divergence, the evaluation schedule, the
@@ -1204,6 +1211,7 @@ class Runner:
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(self.run_dir)
+        threading.excepthook = quiet_writer_thread
         self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(a).items()))
         if a.track:
             import wandb
@@ -1234,7 +1242,10 @@ class Runner:
             signal.signal(s, h)
         kept = f"the last good checkpoint is kept: {self.ckpt_path}" if os.path.isfile(self.ckpt_path) \
             else "no checkpoint was written"
-        self.writer.close()
+        try:
+            self.writer.close()
+        except OSError as e:  # its last flush found the disk full
+            kind, error = (OSError, e) if kind is None else (kind, error)
         self.lock.close()  # frees the folder for this process too (a resume after an error kept in memory)
         self.env.close()
         if self.eval_env is not None:
@@ -1242,6 +1253,8 @@ class Runner:
         if kind is Diverged:
             raise Diverged(f"diverged at {error}; {kept}") from None
         if kind is not None and issubclass(kind, OSError):  # e.g. a full disk: resume once there is room
+            if getattr(error, "filename", None) is None:  # TensorBoard's error, re-raised without its file's name
+                error = f"cannot write the TensorBoard log in {self.run_dir}: {error}"
             raise OSError(f"{error}; {kept}") from None
 
     def begin_iteration(self):

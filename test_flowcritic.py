@@ -1083,6 +1083,33 @@ def test_full_disk_ends_in_one_line_and_keeps_the_last_good_checkpoint(tmp_path,
     assert fc.train(fc.parse_args(["--resume", str(ckpt_path)]), quiet=True)["global_step"] == 512
 
 
+def test_a_full_disk_under_tensorboard_ends_in_one_line_naming_the_log(tmp_path, monkeypatch, capsys):
+    """TensorBoard's writer thread finds the disk full: the run stops at its next write with one line naming the
+    log and the kept checkpoint, without the thread's traceback (before: a traceback, then an error line that
+    named no file)."""
+    from tensorboard.summary.writer import record_writer
+
+    real, records = record_writer.RecordWriter.write, []
+
+    def filling(self, data):
+        records.append(len(data))
+        if len(records) > 60:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(self, data)
+
+    monkeypatch.setattr(record_writer.RecordWriter, "write", filling)
+    monkeypatch.setattr(sys, "argv", ["flowcritic.py", *tiny_cli(checkpoint_every=1, total_timesteps=128 * 100,
+                                                                 run_dir=tmp_path)])
+    with pytest.raises(SystemExit) as stop:
+        fc.main()
+    message = stop.value.code
+    assert isinstance(message, str) and "\n" not in message, message
+    assert message.startswith(f"error: cannot write the TensorBoard log in {tmp_path}: [Errno 28]"), message
+    assert message.endswith(f"the last good checkpoint is kept: {tmp_path / 'checkpoint.pt'}"), message
+    assert "Traceback" not in capsys.readouterr().err
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["iteration"] < 100
+
+
 def test_resume_of_a_finished_run_writes_a_policy_or_summary_that_did_not_land(tmp_path):
     """A full disk (or a signal) at the last iteration can leave a finished checkpoint without policy.pt or
     summary.json; a resume then writes what is missing instead of saying there is nothing to do."""
