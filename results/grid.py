@@ -579,8 +579,9 @@ def variants_summary(rows, tests, weights, variants, tasks=TASKS):
         cells = [f"{weight_cell(wts.get((t, 'flow', 'cpu')), 'all')}; {weight_cell(wts.get((t, 'flow', 'cpu')), 'last')}"]
         for v in variants:
             x = res.get((t, "flow", v))
-            cells.append("–" if not x else f"{seeds_cell(x)}; {diff_cell(tests.get(('versus', t, ('flow', v), ('flow', 'cpu'))))}; "
-                         f"{weight_cell(wts.get((t, 'flow', v)), 'last')}")
+            c = tests.get(("versus", t, ("flow", v), ("flow", "cpu")))  # its interval: variants_table
+            d = "–" if c is None else f"{c['d']:+.0f}, {c['p_holm']:.2f} {c['verdict']}"
+            cells.append("–" if not x else f"{seeds_cell(x)}; {d}; {weight_cell(wts.get((t, 'flow', v)), 'last')}")
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -725,11 +726,10 @@ def report(out, readme, fewer_runs=False):
         md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
     shown = [v for v in VARIANT_GRID if v in labelled(rows)]  # the sweep's other alphas: results/distribution.md
     if shown or data["weights.csv"]:
-        md += ("\n\nThe CoV weights (the batch's 5th–95th percentile, share > 5 % from 1; FlowCritic: its sixth seed) and "
-               "the labelled variants, not the paper's ([what they are](results/distribution.md#a-calibrated-variant-not-"
-               "in-the-paper); per variant: return; − FlowCritic, Holm within the variants' "
-               f"{sum(k[2][1] not in ('cpu', 'table1') for k in tests)} tests; weights over the last 10 %; "
-               "[all rows](results/benchmarks.md#the-labelled-variants)):\n\n"
+        md += ("\n\nThe CoV weights (the batch's 5th–95th percentile, share > 5 % from 1; FlowCritic's sixth seed) and "
+               "the labelled variants ([not the paper's](results/distribution.md#a-calibrated-variant-not-in-the-paper)): "
+               f"return; − FlowCritic, Holm p within the variants' {sum(k[2][1] not in ('cpu', 'table1') for k in tests)} "
+               "tests; weights, last 10 % ([all rows](results/benchmarks.md#the-labelled-variants)):\n\n"
                + variants_summary(rows, tests, data["weights.csv"], shown))
     md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
            "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
