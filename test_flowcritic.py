@@ -2830,7 +2830,7 @@ def test_grid_report_writes_aggregate_json_and_the_readme_block(tmp_path):
     assert text.startswith("intro\n") and text.endswith("after\n") and "(2 tests)" in text
     assert text.count(" wins |") == 2 and "| FlowCritic | 2 |" in text  # a +2,000 gap survives Holm on both tasks
     short = next(l for l in text.splitlines() if l.startswith("| Hopper | –; – |"))  # no weights.csv: no weights
-    assert short.split("|")[3].strip().startswith("3050 ± 71 (2); -150 [") and short.endswith("n.s.; – |")
+    assert short.split("|")[3].strip().startswith("3050 ± 71 (2); -150, ") and short.endswith("n.s.; – |")
     bench = (tmp_path / "benchmarks.md").read_text()  # the variants' full rows, between its own markers
     assert bench.startswith("notes\n") and bench.endswith("more\n") and "old" not in bench
     assert "| Hopper | calibrated | 3050 ± 71 (2) |" in bench and "| Hopper | FlowCritic | 3200 ± 158 (5) |" in bench
