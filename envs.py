@@ -1004,9 +1004,6 @@ def go2_default_config():
         # command then steers to it (0.5 x heading error, clipped to the range), so episodes walk straight lines,
         # which a terrain curriculum that counts distance needs. The policy sees a yaw-rate command either way.
         heading_command=False,
-        # with heading_command, the share of draws that keep their yaw-rate command instead (legged_gym's
-        # heading_command = False for those): a policy that is always steered never learns an unbiased yaw rate
-        held_yaw_prob=0.0,
         forward_commands=False,  # vx drawn from [0, command_range[0]] (forward only, as the parkour recipes)
         spawn_height=0.36,  # legged_gym's 0.42 lands more robots kneeling at kp 20
         max_roll=0.8, max_pitch=1.0,  # rad: beyond either the episode ends, as on base contact
@@ -1031,7 +1028,6 @@ GO2_LIMITS = {  # option: (test, what the error says it must be), beyond the def
     "command_range": (lambda v: bool(np.all((0 <= v) & (v < np.inf))),
                       "3 finite numbers >= 0 (|vx|, |vy|, |yaw rate|)"),
     "zero_command_prob": PROBABILITY,
-    "held_yaw_prob": PROBABILITY,
     "command_resample_steps": AT_LEAST_1, "push_interval_steps": AT_LEAST_1, "history": AT_LEAST_1,
     "tracking_sigma": FINITE_POSITIVE, "foot_height_target": FINITE_POSITIVE, "feet_air_time_target": FINITE_POSITIVE,
     "gait_frequency": (lambda v: 0 <= v < np.inf, "a finite number >= 0 (0: no clock)"),
@@ -1363,8 +1359,6 @@ class Go2(MujocoVecEnv):
         if self.heading_command:  # a zero command stays zero: stand
             self.heading[rows] = self.rng.uniform(-np.pi, np.pi, n)
             self.steering[rows] = cmd.any(1)
-            if self.held_yaw_prob:  # drawn only when asked: the default's random stream stays as it was
-                self.steering[rows] &= self.rng.random(n) >= self.held_yaw_prob
             self._steer(rows[self.steering[rows]])
 
     def _steer(self, rows):
