@@ -1245,7 +1245,8 @@ class Runner:
         try:
             self.writer.close()
         except OSError as e:  # its last flush found the disk full
-            kind, error = (OSError, e) if kind is None else (kind, error)
+            if kind is None:
+                kind, error = OSError, e
         self.lock.close()  # frees the folder for this process too (a resume after an error kept in memory)
         self.env.close()
         if self.eval_env is not None:
