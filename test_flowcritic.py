@@ -2834,6 +2834,7 @@ def test_grid_report_writes_aggregate_json_and_the_readme_block(tmp_path):
     bench = (tmp_path / "benchmarks.md").read_text()  # the variants' full rows, between its own markers
     assert bench.startswith("notes\n") and bench.endswith("more\n") and "old" not in bench
     assert "| Hopper | calibrated | 3050 ± 71 (2) |" in bench and "| Hopper | FlowCritic | 3200 ± 158 (5) |" in bench
+    assert (tmp_path / "variants.png").exists()  # the variant has a task with PPO: its figure is drawn
 
 
 def test_grid_report_into_another_folder_leaves_the_readme_alone(tmp_path):

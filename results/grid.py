@@ -690,6 +690,40 @@ def plot_ablations(rows, path, task=ABLATION_TASK):
     return True
 
 
+def plot_variants(rows, path, tasks=TASKS):
+    """Every seed's score normalised as the aggregates are ((x - random) / (PPO mean - random): PPO's mean is 1)
+    for PPO, FlowCritic and the labelled variants of VARIANT_GRID, a panel per task; a bar: the mean."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res = groups(rows)
+    arms = [("mse", "cpu"), ("flow", "cpu")] + [("flow", v) for v in VARIANT_GRID]
+    tasks = [t for t in tasks if res.get((t, "mse", "cpu")) and any(res.get((t, "flow", v)) for v in VARIANT_GRID)]
+    if not tasks:
+        return False
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    w = 0.8 / len(arms)
+    for j, (c, v) in enumerate(arms):
+        for i, t in enumerate(tasks):
+            x = (np.asarray(res.get((t, c, v), []), float) - RANDOM_RETURNS[t]) / (np.mean(res[(t, "mse", "cpu")]) - RANDOM_RETURNS[t])
+            if len(x):
+                pos = i - 0.4 + w * (j + 0.5)
+                ax.bar(pos, x.mean(), w * 0.9, color=f"C{j}", alpha=0.35, label=arm_name(c, v) if i == 0 else None)
+                ax.scatter(np.full(len(x), pos), x, color=f"C{j}", s=9, zorder=3)
+    ax.axhline(1, color="k", lw=0.6)
+    ax.set_xticks(range(len(tasks)), [f"{t}" for t in tasks])
+    ax.set_ylabel("(return - random) / (PPO mean - random)", fontsize=8)
+    ax.set_title("1M steps, cpu preset: every seed (dots), the mean (bars)", fontsize=9)
+    ax.legend(fontsize=7, ncol=len(arms))
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 BEGIN, END = "<!-- results-table:begin -->", "<!-- results-table:end -->"  # the README's block
 # results/benchmarks.md's block: every labelled variant's full rows (the README has their short form)
 VBEGIN, VEND = "<!-- variants-table:begin -->", "<!-- variants-table:end -->"
@@ -747,6 +781,7 @@ def report(out, readme, fewer_runs=False):
         print(f"warning: no cpu-preset points in {curves_csv}{'' if curves else ' (missing or empty)'}: "
               "curves.png not rebuilt", file=sys.stderr)
     plot_ablations(rows, os.path.join(out, "ablations.png"))
+    plot_variants(rows, os.path.join(out, "variants.png"))
     if text is not None:
         with open(readme, "w") as f:
             f.write(text)
