@@ -754,13 +754,13 @@ def report(out, readme, fewer_runs=False):
           "else n.s.:\n\n" + versus(rows, tests))
     paper = sorted((c["p_holm"], k) for k, c in tests.items() if k[2][1] in ("cpu", "table1"))
     if paper:
-        md += ("\n\nSmallest Holm-adjusted p of the paper's method: " + "; ".join(
+        md += ("\n\nThe paper's method's two smallest Holm-adjusted p: " + "; ".join(
             f"{p:.2f} ({k[1]}{', Table I' if k[0] == 'table1' else ''}, − {NAMES[k[3][0]]})" for p, k in paper[:2]) + ".")
     if any(r["variant"] == "table1" for r in rows):
         md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
     shown = [v for v in VARIANT_GRID if v in labelled(rows)]  # the sweep's other alphas: results/distribution.md
     if shown or data["weights.csv"]:
-        md += ("\n\nThe CoV weights (the batch's 5th–95th percentile, share > 5 % from 1; FlowCritic's sixth seed) and "
+        md += ("\n\nThe CoV weights (the batch's 5th–95th percentile, share > 5 % from 1; for FlowCritic its seed 6, the one run logged with them) and "
                "the labelled variants ([not the paper's](results/distribution.md#a-calibrated-variant-not-in-the-paper)): "
                f"return; − FlowCritic, Holm p within the variants' {sum(k[2][1] not in ('cpu', 'table1') for k in tests)} "
                "tests; weights, last 10 % ([all rows](results/benchmarks.md#the-labelled-variants)):\n\n"
