@@ -40,6 +40,10 @@ import env_bench  # noqa: E402
 import go2_eval  # noqa: E402  (the evaluation harness around go2_deploy's loop)
 import grid  # noqa: E402
 
+# The shipped policies are TorchScript by design (what robot-side loaders take, ONNX beside them), and the pinned
+# torch deprecates torch.jit: its warnings are known, so the summary shows only new ones.
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.:DeprecationWarning")
+
 DEPLOY = str(ROOT / "go2_deploy.py")
 GO2_DIR = ROOT / "assets" / "go2"
 GO2_LEGS = ("FL", "FR", "RL", "RR")
@@ -386,7 +390,7 @@ def test_weighted_ppo_loss_against_explicit_sum():
     lr, adv, w = torch.randn(20) * 0.3, torch.randn(20), torch.rand(20) * 2
     ref = 0.0
     for i in range(20):
-        rho = float(np.exp(lr[i]))
+        rho = math.exp(float(lr[i]))
         ref += w[i] * min(rho * adv[i], min(max(rho, 0.8), 1.2) * adv[i])
     torch.testing.assert_close(fc.weighted_ppo_loss(lr, adv, w, 0.2), -ref / 20)
 
