@@ -466,6 +466,11 @@ def interval(point, boot):
     return [round(float(v), 4) for v in (point, np.percentile(boot, 100 * ALPHA / 2), np.percentile(boot, 100 * (1 - ALPHA / 2)))]
 
 
+def normalised(res, task, x):
+    """Scores on the aggregates' scale, (x - random) / (PPO mean - random): random 0, PPO's mean 1 (res: groups())."""
+    return (np.asarray(x, float) - RANDOM_RETURNS[task]) / (np.mean(res[(task, "mse", "cpu")]) - RANDOM_RETURNS[task])
+
+
 def aggregate(rows, reps=REPS, seed=0):
     """Each cpu-preset critic and labelled variant against PPO over the tasks both have (PPO with >= 1 seed):
     {name: dict(tasks, seeds, iqm, ppo_iqm, p_improvement)}, each statistic [point, low, high] (95 %)."""
@@ -477,9 +482,8 @@ def aggregate(rows, reps=REPS, seed=0):
         if not tasks or (variant != "cpu" and len(tasks) < 2):  # a variant on one task: its table row says it
             continue
         rng = np.random.default_rng(seed)
-        norm = lambda t, x: (np.asarray(x, float) - RANDOM_RETURNS[t]) / (np.mean(res[(t, "mse", "cpu")]) - RANDOM_RETURNS[t])
-        xs = [norm(t, res[(t, critic, variant)]) for t in tasks]
-        ys = [norm(t, res[(t, "mse", "cpu")]) for t in tasks]
+        xs = [normalised(res, t, res[(t, critic, variant)]) for t in tasks]
+        ys = [normalised(res, t, res[(t, "mse", "cpu")]) for t in tasks]
         bx, by = [resample(x, rng, reps) for x in xs], [resample(y, rng, reps) for y in ys]
         out[arm_name(critic, variant)] = dict(
             tasks=tasks, seeds=[len(x) for x in xs], ppo_seeds=[len(y) for y in ys],
@@ -691,8 +695,8 @@ def plot_ablations(rows, path, task=ABLATION_TASK):
 
 
 def plot_variants(rows, path, tasks=TASKS):
-    """Every seed's score normalised as the aggregates are ((x - random) / (PPO mean - random): PPO's mean is 1)
-    for PPO, FlowCritic and the labelled variants of VARIANT_GRID, a panel per task; a bar: the mean."""
+    """Every seed's score on the aggregates' scale (`normalised`) for PPO, FlowCritic and the labelled variants of
+    VARIANT_GRID, grouped by task; a bar: the mean."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -707,13 +711,13 @@ def plot_variants(rows, path, tasks=TASKS):
     w = 0.8 / len(arms)
     for j, (c, v) in enumerate(arms):
         for i, t in enumerate(tasks):
-            x = (np.asarray(res.get((t, c, v), []), float) - RANDOM_RETURNS[t]) / (np.mean(res[(t, "mse", "cpu")]) - RANDOM_RETURNS[t])
+            x = normalised(res, t, res.get((t, c, v), []))
             if len(x):
                 pos = i - 0.4 + w * (j + 0.5)
                 ax.bar(pos, x.mean(), w * 0.9, color=f"C{j}", alpha=0.35, label=arm_name(c, v) if i == 0 else None)
                 ax.scatter(np.full(len(x), pos), x, color=f"C{j}", s=9, zorder=3)
     ax.axhline(1, color="k", lw=0.6)
-    ax.set_xticks(range(len(tasks)), [f"{t}" for t in tasks])
+    ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylabel("(return - random) / (PPO mean - random)", fontsize=8)
     ax.set_title("1M steps, cpu preset: every seed (dots), the mean (bars)", fontsize=9)
     ax.legend(fontsize=7, ncol=len(arms))
