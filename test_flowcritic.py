@@ -2759,11 +2759,18 @@ def test_grid_iqm_and_probability_of_improvement_against_direct_formulas():
     direct = np.mean([1.0 if u > v else 0.5 if u == v else 0.0 for u in a for v in b])  # Mann-Whitney U / (n m)
     assert grid.improvement(a, b) == pytest.approx(direct) and grid.improvement(a, a) == 0.5
     # stratified: each task's runs are resampled within the task, normalised by PPO's mean and the random return
-    rows = [dict(env=t, critic=c, variant="cpu", seed=s, eval_return=v) for t, c, vals in (
-        ("Hopper", "mse", [116.7, 216.7]), ("Hopper", "flow", [316.7, 416.7, 366.7]),
-        ("Ant", "mse", [52.0, 52.0]), ("Ant", "flow", [152.0, 52.0])) for s, v in enumerate(vals)]
+    rows = [dict(env=t, critic=c, variant=var, seed=s, eval_return=v) for t, c, var, vals in (
+        ("Hopper", "mse", "cpu", [116.7, 216.7]), ("Hopper", "flow", "cpu", [316.7, 416.7, 366.7]),
+        ("Ant", "mse", "cpu", [52.0, 52.0]), ("Ant", "flow", "cpu", [152.0, 52.0]),
+        ("Hopper", "flow", "calibrated", [316.7, 116.7]), ("Ant", "flow", "calibrated", [52.0, 252.0]))
+        for s, v in enumerate(vals)]
     agg = grid.aggregate(rows, reps=2000)
-    assert list(agg) == ["FlowCritic"] and agg["FlowCritic"]["tasks"] == ["Hopper", "Ant"]
+    assert list(agg) == ["FlowCritic", "FlowCritic calibrated"] and agg["FlowCritic"]["tasks"] == ["Hopper", "Ant"]
+    # a variant against the paper's FlowCritic too: Hopper 0.5 / 6 (one tie), Ant (0 + 0.5 + 1 + 1) / 4
+    assert "p_vs_flowcritic" not in agg["FlowCritic"]
+    point, lo, hi = agg["FlowCritic calibrated"]["p_vs_flowcritic"]
+    assert point == pytest.approx((0.5 / 6 + 2.5 / 4) / 2, abs=1e-4) and lo <= point <= hi
+    assert "| FlowCritic | 2 |" in grid.aggregate_table(agg) and grid.aggregate_table(agg).splitlines()[2].endswith("| – |")
     hop = (np.array([316.7, 416.7, 366.7]) - 16.7) / (166.7 - 16.7)  # 2, 2.67, 2.33; Ant: (x + 48) / 100 = 2, 1
     assert agg["FlowCritic"]["iqm"][0] == pytest.approx(grid.iqm(np.r_[hop, 2.0, 1.0]), abs=1e-4)
     assert agg["FlowCritic"]["p_improvement"][0] == pytest.approx((1 + 0.75) / 2)  # Hopper all above; Ant 3 of 4

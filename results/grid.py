@@ -491,6 +491,14 @@ def aggregate(rows, reps=REPS, seed=0):
             ppo_iqm=interval(iqm(np.concatenate(ys)), iqm(np.concatenate(by, 1))),
             p_improvement=interval(np.mean([improvement(x, y) for x, y in zip(xs, ys)]),
                                    np.mean([improvement(x, y) for x, y in zip(bx, by)], 0)))
+        both = [i for i, t in enumerate(tasks) if len(res.get((t, "flow", "cpu"), ())) >= 2]
+        if variant != "cpu" and both:  # a variant against what it varies, the paper's FlowCritic (own draws)
+            zs = [normalised(res, tasks[i], res[(tasks[i], "flow", "cpu")]) for i in both]
+            rng = np.random.default_rng(seed + 1)
+            bx, bz = [resample(xs[i], rng, reps) for i in both], [resample(z, rng, reps) for z in zs]
+            out[arm_name(critic, variant)]["p_vs_flowcritic"] = interval(
+                np.mean([improvement(xs[i], z) for i, z in zip(both, zs)]),
+                np.mean([improvement(x, z) for x, z in zip(bx, bz)], 0))
     return out
 
 
@@ -591,10 +599,10 @@ def variants_summary(rows, tests, weights, variants, tasks=TASKS):
 
 
 def aggregate_table(agg):
-    lines = ["| X | tasks | IQM | P(X > PPO) |", "|---|---|---|---|"]
-    f = lambda s, nd=3: f"{s[0]:.{nd}f} [{s[1]:.{nd}f}, {s[2]:.{nd}f}]"  # 3 places: 0.996 is not 1.00
+    lines = ["| X | tasks | IQM | P(X > PPO) | P(X > FlowCritic) |", "|---|---|---|---|---|"]
+    f = lambda s, nd=3: f"{s[0]:.{nd}f} [{s[1]:.{nd}f}, {s[2]:.{nd}f}]" if s else "–"  # 3 places: 0.996 is not 1.00
     for name, a in agg.items():
-        lines.append(f"| {name} | {len(a['tasks'])} | {f(a['iqm'])} | {f(a['p_improvement'])} |")
+        lines.append(f"| {name} | {len(a['tasks'])} | {f(a['iqm'])} | {f(a['p_improvement'])} | {f(a.get('p_vs_flowcritic'))} |")
     return "\n".join(lines)
 
 
@@ -764,13 +772,13 @@ def report(out, readme, fewer_runs=False):
         md += ("\n\nTable I's defaults (`--preset paper`) at the same 1M steps:\n\n" + table(rows, TASKS[:2], "table1", ("flow", "mse"), tests))
     shown = [v for v in VARIANT_GRID if v in labelled(rows)]  # the sweep's other alphas: results/distribution.md
     if shown or data["weights.csv"]:
-        md += ("\n\nThe CoV weights (the batch's 5th–95th percentile, share > 5 % from 1; for FlowCritic its seed 6, the one run logged with them) and "
+        md += ("\n\nThe CoV weights (5th–95th percentile of a batch, share > 5 % from 1; FlowCritic: seed 6, the run logged with them) and "
                "the labelled variants ([not the paper's](results/distribution.md#a-calibrated-variant-not-in-the-paper)): "
-               f"return; − FlowCritic, Holm p within the variants' {sum(k[2][1] not in ('cpu', 'table1') for k in tests)} "
-               "tests; weights, last 10 % ([all rows](results/benchmarks.md#the-labelled-variants)):\n\n"
+               f"return; − FlowCritic, Holm p ({sum(k[2][1] not in ('cpu', 'table1') for k in tests)} "
+               "tests); weights, last 10 % ([all rows](results/benchmarks.md#the-labelled-variants)):\n\n"
                + variants_summary(rows, tests, data["weights.csv"], shown))
-    md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), P(X > PPO); 95 % stratified "
-           "bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
+    md += ("\n\nAcross tasks (rliable: IQM of (x − random) / (PPO mean − random), probabilities of improvement; "
+           "95 % stratified bootstrap):\n\n" + aggregate_table(agg["vs_ppo"]) + "\n\n" + modes(rows))
     text = None
     if readme:
         text = open(readme).read()
