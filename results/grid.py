@@ -24,7 +24,8 @@ truncated runs.csv must not quietly empty the README. A missing curves.csv is sa
 The statistics (see the comment above `RANDOM_RETURNS`): mean ± sample std (ddof 1) per cell; FlowCritic -
 each baseline by Welch's t-interval and test, Holm-corrected within its family (the paper's; the variants') (a
 verdict other than "n.s." (not significant) only where the adjusted test rejects at 5 %); across tasks rliable's IQM of
-normalised scores and average probability of improvement over PPO with stratified bootstrap intervals,
+normalised scores and average probability of improvement over PPO (a variant: over FlowCritic too) with
+stratified bootstrap intervals,
 written to results/aggregate.json too; the share of runs in each mode of the bimodal tasks.
 """
 import argparse
