@@ -3433,3 +3433,8 @@ def test_envs_make_refuses_bad_arguments(name, num_envs, kwargs, match):
     assert "\n" not in str(e.value)
     with pytest.raises(ValueError, match=match):
         envs.make(name, num_envs, **kwargs)
+
+
+def test_the_readme_stays_a_readme():
+    """The brief's limit: README.md <= 20 KB, generated tables included (a grid merge can push it over)."""
+    assert len((ROOT / "README.md").read_bytes()) <= 20_000
