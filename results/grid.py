@@ -467,6 +467,12 @@ def interval(point, boot):
     return [round(float(v), 4) for v in (point, np.percentile(boot, 100 * ALPHA / 2), np.percentile(boot, 100 * (1 - ALPHA / 2)))]
 
 
+def improvement_interval(xs, ys, rng, reps=REPS):
+    """Average P(X > Y) over tasks (xs, ys: each task's runs) with its stratified-bootstrap interval."""
+    bx, by = [resample(x, rng, reps) for x in xs], [resample(y, rng, reps) for y in ys]
+    return interval(np.mean([improvement(x, y) for x, y in zip(xs, ys)]), np.mean([improvement(x, y) for x, y in zip(bx, by)], 0))
+
+
 def normalised(res, task, x):
     """Scores on the aggregates' scale, (x - random) / (PPO mean - random): random 0, PPO's mean 1 (res: groups())."""
     return (np.asarray(x, float) - RANDOM_RETURNS[task]) / (np.mean(res[(task, "mse", "cpu")]) - RANDOM_RETURNS[task])
@@ -495,11 +501,8 @@ def aggregate(rows, reps=REPS, seed=0):
         both = [i for i, t in enumerate(tasks) if len(res.get((t, "flow", "cpu"), ())) >= 2]
         if variant != "cpu" and both:  # a variant against what it varies, the paper's FlowCritic (own draws)
             zs = [normalised(res, tasks[i], res[(tasks[i], "flow", "cpu")]) for i in both]
-            rng = np.random.default_rng(seed + 1)
-            bx, bz = [resample(xs[i], rng, reps) for i in both], [resample(z, rng, reps) for z in zs]
-            out[arm_name(critic, variant)]["p_vs_flowcritic"] = interval(
-                np.mean([improvement(xs[i], z) for i, z in zip(both, zs)]),
-                np.mean([improvement(x, z) for x, z in zip(bx, bz)], 0))
+            out[arm_name(critic, variant)]["p_vs_flowcritic"] = improvement_interval(
+                [xs[i] for i in both], zs, np.random.default_rng(seed + 1), reps)
     return out
 
 
