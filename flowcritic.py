@@ -927,10 +927,21 @@ class ExportedPolicy(nn.Module):
         return self.actor_mean(self.obs_norm(obs))
 
 
+SCRIPTED = {}  # compiled deployment policies by structure, refilled with the weights at each export
+
+
 def script_policy(actor, obs_norm):
-    """The deployment policy in TorchScript, which compiles ExportedPolicy from this file as it is on disk at the
-    first call: a run calls this at its start, so its exports reuse that and survive edits to flowcritic.py."""
-    return torch.jit.script(ExportedPolicy(copy.deepcopy(obs_norm).cpu(), copy.deepcopy(actor.mean).cpu()).eval())
+    """The deployment policy in TorchScript. torch.jit.script parses ExportedPolicy's source from this file as it
+    is on disk at every call, so a policy is compiled once per structure (a run does so at its start) and later
+    exports only copy the weights in: they survive edits to flowcritic.py under a running training."""
+    sd = {"obs_norm": obs_norm.state_dict(), "actor_mean": actor.mean.state_dict()}
+    key = (type(actor.mean), obs_norm.clip, *((p, k, tuple(v.shape)) for p in sd for k, v in sd[p].items()))
+    if key not in SCRIPTED:
+        SCRIPTED[key] = torch.jit.script(ExportedPolicy(copy.deepcopy(obs_norm).cpu(), copy.deepcopy(actor.mean).cpu()))
+    module = SCRIPTED[key].eval()
+    for p in sd:
+        getattr(module, p).load_state_dict(sd[p])
+    return module
 
 
 def export_policy(path, actor, obs_norm, metadata):

@@ -887,12 +887,16 @@ def test_export_survives_an_edit_of_flowcritic_py_under_a_running_training(tmp_p
     spec.loader.exec_module(mod)
     actor, norm = mod.Actor(11, 3, (16, 16)), mod.Normalizer(11)
     mod.script_policy(actor, norm)  # as a run does at its start
-    path.write_text("# an edit\n# of the file\n" + src)
-    mod.export_policy(str(tmp_path / "p.pt"), actor, norm, {"format": "flowcritic-policy/1"})
-    policy, _ = fc.load_policy(str(tmp_path / "p.pt"))
-    obs = torch.randn(4, 11)
-    with torch.no_grad():
-        torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
+    for lines in (2, 5, 40):  # every edit moves the class: TorchScript would read other lines as its source
+        path.write_text("# an edit\n" * lines + src)
+        with torch.no_grad():
+            actor.mean[0].weight.add_(0.1)  # the export holds the weights of its own moment
+        norm.update(torch.randn(64, 11) * lines)
+        mod.export_policy(str(tmp_path / f"p{lines}.pt"), actor, norm, {"format": "flowcritic-policy/1"})
+        policy, _ = fc.load_policy(str(tmp_path / f"p{lines}.pt"))
+        obs = torch.randn(4, 11)
+        with torch.no_grad():
+            torch.testing.assert_close(policy(obs), actor.mean(norm(obs)))
 
 
 def test_corrupt_resume_file_is_refused(tmp_path):
