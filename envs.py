@@ -1290,10 +1290,6 @@ class Go2(MujocoVecEnv):
     def critic_observation(self):
         return np.concatenate([self.clean_observation()] + self.privileged(), 1)
 
-    # flowcritic.py --estimator's targets, columns of critic_observation: the base velocity and the foot contacts
-    # (Ji et al. 2022 estimate these two, with foot heights)
-    estimator_index = property(lambda self: list(range(self.frame_dim, self.frame_dim + 7)))
-
     def mirror_maps(self):
         """(obs index, obs sign, action index, action sign): GO2_MIRROR over the policy observation's frames."""
         index, sign, start = [], [], 0

@@ -125,10 +125,6 @@ class Args:
     """weight of a left-right mirror loss on the actor mean, mean (mu(M s) - M mu(s))^2 with the target M mu(s)
     held fixed (Yu et al. 2018; rsl_rl's symmetry mirror_loss_coeff), for tasks with a mirror (the Go2 tasks);
     not in the paper: 0, off"""
-    estimator: bool = False
-    """Ji et al. 2022's concurrent state estimator, for the Go2 tasks (not in the paper): an MLP trained by regression
-    beside the critic estimates the base velocity and foot contacts (the critic's privileged input) from the policy's
-    observation, and the actor acts on [observation, estimate]; the exported policy holds both"""
     mirror_augment: bool = False
     """rsl_rl's symmetry data augmentation: every minibatch's samples also enter the PPO loss mirrored (M s, M a,
     the same advantage, weight and old log-probability); the critic trains on the collected states only (rsl_rl
@@ -226,26 +222,12 @@ class Normalizer(nn.Module):
         return torch.clamp((x - self.mean) / torch.sqrt(self.var + 1e-8), -self.clip, self.clip)
 
 
-class EstimatedMean(nn.Module):
-    """--estimator (Ji et al. 2022; not in the paper): the actor mean on [observation, estimate], the estimate an
-    ELU MLP's of privileged quantities, trained by its regression loss alone (it enters the policy detached)."""
-
-    def __init__(self, obs_dim, est_dim, act_dim, hidden):
-        super().__init__()
-        self.estimator = mlp([obs_dim, 256, 128, est_dim], nn.ELU)
-        self.policy = mlp([obs_dim + est_dim, *hidden, act_dim], nn.Tanh, out_std=0.01)
-
-    def forward(self, obs):
-        return self.policy(torch.cat([obs, self.estimator(obs).detach()], -1))
-
-
 class Actor(nn.Module):
-    """Gaussian policy: Tanh MLP mean (with --estimator an EstimatedMean), state-independent log-std."""
+    """Gaussian policy: Tanh MLP mean, state-independent log-std."""
 
-    def __init__(self, obs_dim, act_dim, hidden, init_std=1.0, est_dim=0):
+    def __init__(self, obs_dim, act_dim, hidden, init_std=1.0):
         super().__init__()
-        self.mean = EstimatedMean(obs_dim, est_dim, act_dim, hidden) if est_dim else \
-            mlp([obs_dim, *hidden, act_dim], nn.Tanh, out_std=0.01)
+        self.mean = mlp([obs_dim, *hidden, act_dim], nn.Tanh, out_std=0.01)
         self.logstd = nn.Parameter(torch.full((act_dim,), math.log(init_std)))
 
     def dist(self, obs):
@@ -754,9 +736,6 @@ def update(actor, critic, actor_opt, critic_opt, b, weights, iteration, args, no
                 pg_loss, mirror_loss = mirror_terms(actor, norm, b["raw_obs"][mb], b["act"][mb], b["logp"][mb], logratio,
                                                     mb_adv, weights[mb], dist, mirror, args)
             entropy = dist.entropy().sum(-1).mean()
-            if "est" in b:  # --estimator's regression on the privileged targets
-                est_loss = (actor.mean.estimator(b["obs"][mb]) - b["est"][mb]).pow(2).mean()
-                pg_loss = pg_loss + est_loss
             # Critic and actor share no parameters: one backward pass gives each its own gradient.
             critic_opt.zero_grad(set_to_none=True)
             actor_opt.zero_grad(set_to_none=True)
@@ -772,7 +751,6 @@ def update(actor, critic, actor_opt, critic_opt, b, weights, iteration, args, no
                 clipfracs.append(((logratio.exp() - 1.0).abs() > args.clip_coef).float().mean())
     return {"value_loss": v_loss, "policy_loss": pg_loss, "entropy": entropy, "approx_kl": approx_kl,
             "clipfrac": torch.stack(clipfracs).mean(), "mirror_loss": mirror_loss,
-            "estimator_loss": est_loss if "est" in b else None,
             "vclip_frac": torch.stack(vclipfracs).mean() if vclipfracs else None}
 
 
@@ -802,8 +780,7 @@ def train(args, quiet=False):
         bf16, bf16_speedup = dp.broadcast((True, None) if device.type == "cuda" else  # timed on rank 0 alone
                                           None if dp.rank else bf16_is_faster(args.critic_hidden, cobs_dim))
 
-    est_index = torch.as_tensor(env.estimator_index, device=device) if args.estimator else None
-    actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_std, 0 if est_index is None else len(est_index)).to(device)
+    actor = Actor(obs_dim, act_dim, args.actor_hidden, args.init_std).to(device)
     critic = make_critic(cobs_dim, args).to(device)
     critic.bf16 = bf16
     # Asymmetric actor-critic (rsl_rl): the critic may see privileged state; each has its own normaliser.
@@ -885,8 +862,6 @@ def train(args, quiet=False):
             batch = dict(raw_obs=b_raw_obs, obs=norm(b_raw_obs), cobs=cnorm(cobs_buf.reshape(-1, cobs_dim)),
                          act=act_buf.reshape(-1, act_dim), logp=logp_buf.reshape(-1), adv=advantages.reshape(-1),
                          tgt=targets.reshape(batch_size, -1))
-            if est_index is not None:
-                batch["est"] = cobs_buf.reshape(-1, cobs_dim)[:, est_index]
             losses = update(actor, critic, actor_opt, critic_opt, batch, weights, iteration, args, norm, mirror, dp)
             check_finite(iteration, losses["value_loss"], losses["policy_loss"], actor, critic)
             # The normalisers move only between iterations: rollout, values and update see the same stats.
@@ -1040,17 +1015,14 @@ def init_actor(src, actor, obs_norm):
     quantities, older) get zero input weights and the source's statistics, so the policy is unchanged."""
     widths = lambda sd: [sd["0.weight"].shape[1]] + [v.shape[0] for k, v in sd.items() if k.endswith("bias")]
     sd = dict(src["actor_mean"])
-    if any(k.startswith("estimator.") for k in sd):
-        raise ValueError("--init-from: the source actor has an --estimator; continue it with --resume")
-    mean = getattr(actor.mean, "policy", actor.mean)  # --estimator: its estimate's columns start at zero too
-    got, want, obs_dim = widths(sd), widths(mean.state_dict()), obs_norm.mean.numel()
-    if got[1:] != want[1:] or obs_dim % got[0]:
+    got, want = widths(sd), widths(actor.mean.state_dict())
+    if got[1:] != want[1:] or want[0] % got[0]:
         raise ValueError(f"--init-from: the source actor is {got} wide (observation, hidden..., action), this run's "
                          f"{want}: the widths must match, the observation be 1 or more copies of the source's")
     w = sd["0.weight"]
     sd["0.weight"] = torch.cat([w, w.new_zeros(w.shape[0], want[0] - got[0])], 1)
-    mean.load_state_dict(sd)
-    obs_norm.load_state_dict({n: v.repeat(obs_dim // got[0]) if v.dim() else v for n, v in src["obs_norm"].items()})
+    actor.mean.load_state_dict(sd)
+    obs_norm.load_state_dict({n: v.repeat(want[0] // got[0]) if v.dim() else v for n, v in src["obs_norm"].items()})
 
 
 def holds_run(folder):
@@ -1477,9 +1449,6 @@ def check_args(args):
     except Exception:
         raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
     envs.check_make(args.env, args.num_envs, seed=args.seed, **kw)
-    need(not args.estimator or hasattr(envs.TASKS.get(args.env), "estimator_index"),
-         f"--estimator needs a task with privileged quantities to estimate "
-         f"({', '.join(k for k, c in envs.TASKS.items() if hasattr(c, 'estimator_index'))}), got --env {args.env}")
     need((args.mirror_coef == 0 and not args.mirror_augment) or hasattr(envs.TASKS.get(args.env), "mirror_maps"),
          f"--mirror-coef and --mirror-augment need a task with a left-right mirror "
          f"({', '.join(k for k, c in envs.TASKS.items() if hasattr(c, 'mirror_maps'))}), got --env {args.env}")

@@ -37,6 +37,7 @@ ROOT = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT / "results"))
 import distribution  # noqa: E402  (results/: the scripts import their helpers as siblings)
 import env_bench  # noqa: E402
+import go2_adapt  # noqa: E402
 import go2_eval  # noqa: E402  (the evaluation harness around go2_deploy's loop)
 import grid  # noqa: E402
 
@@ -2476,6 +2477,27 @@ def test_deploy_sensor_noise_is_the_training_envs_and_repeats_by_seed(tmp_path):
         go2_eval.run(go2_eval.Args(policy=policy, seed=3))  # flat and noise-free: a seed draws nothing
     with pytest.raises(go2_deploy.DeployError, match="flat ground has none"):
         go2_deploy.run(go2_deploy.Args(policy=policy, seed=3))
+
+
+def test_adaptation_screens_append_one_row_each_and_resume(tmp_path, monkeypatch):
+    """results/go2_adapt.py: one CSV row per (policy, screen), its falls and cells as go2_eval counts them; a
+    second call skips what the CSV holds; an unknown screen is one error before any run; --plot draws the rows."""
+    monkeypatch.setattr(go2_adapt, "CSV", str(tmp_path / "screens.csv"))
+    monkeypatch.setitem(go2_adapt.SCREENS, "short", ["--variants", "--cmd", "0.5", "0", "0", "--duration", "2"])
+    policy = str(GO2_DIR / "policy.pt")
+    for _ in range(2):
+        go2_adapt.main(["--screens", "short", policy])
+    with open(tmp_path / "screens.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 1 and rows[0]["policy"] == policy and rows[0]["history"] == "5"
+    assert (rows[0]["runs"], rows[0]["falls"], rows[0]["cells_total"]) == ("6", "0", "6")
+    assert 4 <= int(rows[0]["cells_met"]) <= 6  # the shipped policy tracks vx = 0.5 on the variants (deploy.md: 6)
+    with pytest.raises(go2_eval.DeployError, match="--screens takes"):
+        go2_adapt.main(["--screens", "bogus", policy])
+    with open(tmp_path / "screens.csv", "a") as f:
+        f.write(f"runs/x/policy_20.pt,5,163840,script,6,0,12,18\n{policy},5,0,script,6,0,15,18\n")
+    go2_adapt.main(["--plot", str(tmp_path / "p.png")])
+    assert (tmp_path / "p.png").stat().st_size > 1000
 
 
 def test_eval_variants_edit_the_model_and_load_in_the_loop(tmp_path, capsys):
