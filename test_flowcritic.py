@@ -1269,6 +1269,7 @@ b["obs"] = obs_norm(b["raw_obs"])
 fc.update(actor, critic, actor_opt, critic_opt, b, weights, 1, args, obs_norm, None, dp)
 torch.save(dict(actor=actor.state_dict(), critic=critic.state_dict(), obs_norm=obs_norm.state_dict(),
                 scale=scaler.stats.state_dict(), weights=dp.cat(weights)), os.path.join(sys.argv[1], f"{world}_{rank}.pt"))
+dp.close()  # as train() ends: a process group left to the interpreter's exit can abort in gloo's threads
 '''
 
 
