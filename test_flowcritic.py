@@ -2495,6 +2495,11 @@ def test_adaptation_screens_append_one_row_each_and_resume(tmp_path, monkeypatch
     assert 4 <= int(rows[0]["cells_met"]) <= 6  # the shipped policy tracks vx = 0.5 on the variants (deploy.md: 6)
     with pytest.raises(go2_eval.DeployError, match="--screens takes"):
         go2_adapt.main(["--screens", "bogus", policy])
+    with pytest.raises(go2_eval.DeployError, match="not found"):  # a missing policy stops it before any screen
+        go2_adapt.main(["--screens", "script", str(GO2_DIR / "policy_nominal.pt"), str(tmp_path / "none.pt")])
+    with pytest.raises(go2_eval.DeployError, match="usage"):
+        go2_adapt.main([])
+    assert len(list(csv.DictReader(open(tmp_path / "screens.csv")))) == 1
     with open(tmp_path / "screens.csv", "a") as f:
         f.write(f"runs/x/policy_20.pt,5,163840,script,6,0,12,18\n{policy},5,0,script,6,0,15,18\n")
     go2_adapt.main(["--plot", str(tmp_path / "p.png")])

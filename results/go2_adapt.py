@@ -34,19 +34,20 @@ def plot(out):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     with open(CSV) as f:
-        rows = [r for r in csv.DictReader(f) if r["screen"] == "script" and r["policy"].startswith("runs/")]
+        rows = [r for r in csv.DictReader(f) if r["screen"] == "script"]
     curves = {}
     for r in rows:
-        curves.setdefault(r["policy"].split("/")[1], []).append((int(r["global_step"]) / 1e6, int(r["cells_met"])))
-    shipped = [int(r["cells_met"]) for r in csv.DictReader(open(CSV))
-               if r["policy"] == "assets/go2/policy.pt" and r["screen"] == "script"][:1]
+        if r["policy"].startswith("runs/"):
+            curves.setdefault(r["policy"].split("/")[1], []).append((int(r["global_step"]) / 1e6, int(r["cells_met"])))
+    shipped = [int(r["cells_met"]) for r in rows if r["policy"] == "assets/go2/policy.pt"][:1]
     fig, ax = plt.subplots(figsize=(7, 3.8))
-    # colour: the input (this file's run names: ad_/ft_ + h5, h25 or est); line: ft_ runs at std 0.1, lambda 1
+    # colour: the input named in the run folder (h5, h25, est); solid: the ft_ runs (std 0.1, lambda 1)
     colour = lambda run: "C2" if "est" in run else "C1" if "h25" in run else "C0"  # noqa: E731
     for run, pts in sorted(curves.items()):
         x, y = zip(*([(0.0, shipped[0])] if shipped else []) + sorted(pts))
         ax.plot(x, y, marker="o", ms=3, color=colour(run), ls="-" if run.startswith("ft_") else "--", label=run)
-    ax.set(xlabel="fine-tune steps from assets/go2/checkpoint.pt (M)", ylabel="cells met of 18 (default script, 6 variants)", ylim=(-0.5, 18.5))
+    ax.set(xlabel="fine-tune steps from assets/go2/checkpoint.pt (M)",
+           ylabel="cells met of 18 (default script, 6 variants)", ylim=(-0.5, 18.5))
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
@@ -60,14 +61,15 @@ def main(argv):
         screens, argv = argv[1].split(","), argv[2:]
         if not set(screens) <= set(SCREENS):
             raise go2_eval.DeployError(f"--screens takes some of {','.join(SCREENS)}, got {','.join(screens)}")
-    policies = argv
+    if not argv or any(a.startswith("--") for a in argv):
+        raise go2_eval.DeployError("usage: go2_adapt.py [--screens S,...] POLICY... | --plot OUT.png")
+    metas = {path: go2_eval.go2_deploy.load_policy(path)[1] for path in argv}  # every policy loads before any screen
     done = set()
     if os.path.exists(CSV):
         with open(CSV) as f:
             done = {(r["policy"], r["screen"]) for r in csv.DictReader(f)}
     torch.set_num_threads(1)
-    for path in policies:
-        meta = go2_eval.go2_deploy.load_policy(path)[1]
+    for path, meta in metas.items():
         for screen in screens:
             flags = SCREENS[screen]
             if (path, screen) in done:
